@@ -1,0 +1,277 @@
+"""Functional neural-network primitives: each module is `init(key, ...) -> params` plus a pure apply function.
+
+Params are nested dicts of arrays with readable names (`{"w": ..., "b": ...}`); static hyper-parameters
+(strides, head counts, rates) are arguments of the apply function, never leaves of the params tree.
+Layouts: dense weights are [in, out]; conv weights are HWIO and activations NHWC.
+Norms compute their statistics in float32 and return the input dtype, so bf16 compute stays stable.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+
+Params = dict
+
+
+# ----------------------------------------------------------------------------------------------- initialisers
+
+def xavier_uniform(key, shape, fan_in, fan_out, dtype=jnp.float32):
+    limit = math.sqrt(6.0 / (fan_in + fan_out))
+    return jax.random.uniform(key, shape, dtype, -limit, limit)
+
+
+def lecun_normal(key, shape, fan_in, dtype=jnp.float32):
+    return jax.random.normal(key, shape, dtype) / math.sqrt(fan_in)
+
+
+def torch_uniform(key, shape, fan_in, dtype=jnp.float32):
+    """PyTorch's default Linear/Conv init (kaiming_uniform with a=sqrt(5)): U(-1/sqrt(fan_in), 1/sqrt(fan_in))."""
+    bound = 1.0 / math.sqrt(fan_in)
+    return jax.random.uniform(key, shape, dtype, -bound, bound)
+
+
+# ----------------------------------------------------------------------------------------------- dense
+
+def dense_init(key, d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier") -> Params:
+    """Linear layer params: w [d_in, d_out], b [d_out]. init: xavier | lecun | torch | zeros."""
+    kw, kb = jax.random.split(key)
+    if init == "xavier":
+        w = xavier_uniform(kw, (d_in, d_out), d_in, d_out)
+    elif init == "lecun":
+        w = lecun_normal(kw, (d_in, d_out), d_in)
+    elif init == "torch":
+        w = torch_uniform(kw, (d_in, d_out), d_in)
+    elif init == "zeros":
+        w = jnp.zeros((d_in, d_out), jnp.float32)
+    else:
+        raise ValueError(f"dense_init: unknown init {init!r}; expected xavier, lecun, torch or zeros")
+    params = {"w": w}
+    if bias:
+        params["b"] = torch_uniform(kb, (d_out,), d_in) if init == "torch" else jnp.zeros((d_out,), jnp.float32)
+    return params
+
+
+def dense(params: Params, x):
+    y = x @ params["w"].astype(x.dtype)
+    if "b" in params:
+        y = y + params["b"].astype(x.dtype)
+    return y
+
+
+# ----------------------------------------------------------------------------------------------- convolutions
+
+def conv_init(key, kernel: int, c_in: int, c_out: int, *, bias: bool = False, init: str = "kaiming") -> Params:
+    """NHWC convolution params: w [k, k, c_in, c_out] (HWIO), optional b [c_out]."""
+    kw, kb = jax.random.split(key)
+    fan_in = kernel * kernel * c_in
+    if init == "kaiming":  # He normal, fan_out mode as torchvision's ResNet
+        w = jax.random.normal(kw, (kernel, kernel, c_in, c_out)) * math.sqrt(2.0 / (kernel * kernel * c_out))
+    elif init == "lecun":
+        w = lecun_normal(kw, (kernel, kernel, c_in, c_out), fan_in)
+    elif init == "torch":
+        w = torch_uniform(kw, (kernel, kernel, c_in, c_out), fan_in)
+    else:
+        raise ValueError(f"conv_init: unknown init {init!r}; expected kaiming, lecun or torch")
+    params = {"w": w.astype(jnp.float32)}
+    if bias:
+        params["b"] = torch_uniform(kb, (c_out,), fan_in) if init == "torch" else jnp.zeros((c_out,), jnp.float32)
+    return params
+
+
+def _conv(x, w, stride: int, padding):
+    if isinstance(padding, int):
+        padding = ((padding, padding), (padding, padding))
+    return jax.lax.conv_general_dilated(
+        x, w, window_strides=(stride, stride), padding=padding,
+        dimension_numbers=("NHWC", "HWIO", "NHWC"))
+
+
+def conv(params: Params, x, *, stride: int = 1, padding="SAME"):
+    """NHWC convolution; padding is 'SAME', 'VALID', an int (symmetric, PyTorch style) or explicit pairs."""
+    y = _conv(x, params["w"].astype(x.dtype), stride, padding)
+    if "b" in params:
+        y = y + params["b"].astype(x.dtype)
+    return y
+
+
+def standardize_weight(w, eps: float = 1e-5):
+    """Weight standardisation (Qiao et al. 2019): zero mean, unit variance per output channel over HWI."""
+    w = w.astype(jnp.float32)
+    mean = w.mean(axis=(0, 1, 2), keepdims=True)
+    var = w.var(axis=(0, 1, 2), keepdims=True)
+    return (w - mean) * jax.lax.rsqrt(var + eps)
+
+
+def ws_conv(params: Params, x, *, stride: int = 1, padding="SAME", eps: float = 1e-5):
+    """Weight-standardised NHWC convolution (as in BiT / Octo's ResNet-26)."""
+    y = _conv(x, standardize_weight(params["w"], eps).astype(x.dtype), stride, padding)
+    if "b" in params:
+        y = y + params["b"].astype(x.dtype)
+    return y
+
+
+# ----------------------------------------------------------------------------------------------- normalisation
+
+def layer_norm_init(d: int, *, affine: bool = True) -> Params:
+    return {"scale": jnp.ones((d,), jnp.float32), "bias": jnp.zeros((d,), jnp.float32)} if affine else {}
+
+
+def layer_norm(params: Params, x, *, eps: float = 1e-5):
+    """LayerNorm over the last axis; params may be {} (no affine, as adaLN uses)."""
+    x32 = x.astype(jnp.float32)
+    mean = x32.mean(-1, keepdims=True)
+    var = jnp.square(x32 - mean).mean(-1, keepdims=True)
+    y = (x32 - mean) * jax.lax.rsqrt(var + eps)
+    if "scale" in params:
+        y = y * params["scale"] + params["bias"]
+    return y.astype(x.dtype)
+
+
+def group_norm_init(c: int) -> Params:
+    return {"scale": jnp.ones((c,), jnp.float32), "bias": jnp.zeros((c,), jnp.float32)}
+
+
+def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5):
+    """GroupNorm over NHWC activations (channels split into `groups` contiguous groups, as PyTorch)."""
+    n, h, w, c = x_NHWC.shape
+    if c % groups:
+        raise ValueError(f"group_norm: {c} channels cannot be split into {groups} groups")
+    x = x_NHWC.astype(jnp.float32).reshape(n, h, w, groups, c // groups)
+    mean = x.mean(axis=(1, 2, 4), keepdims=True)
+    var = jnp.square(x - mean).mean(axis=(1, 2, 4), keepdims=True)
+    y = ((x - mean) * jax.lax.rsqrt(var + eps)).reshape(n, h, w, c)
+    return (y * params["scale"] + params["bias"]).astype(x_NHWC.dtype)
+
+
+# ----------------------------------------------------------------------------------------------- dropout
+
+def dropout(x, rate: float, *, key=None, train: bool = False):
+    """Inverted dropout; identity unless train and rate > 0 (then `key` is required)."""
+    if not train or rate == 0.0:
+        return x
+    if key is None:
+        raise ValueError("dropout: train=True with rate > 0 needs a PRNG key")
+    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    return jnp.where(keep, x / (1.0 - rate), 0).astype(x.dtype)
+
+
+# ----------------------------------------------------------------------------------------------- attention
+
+def attention_init(key, d: int, *, d_kv: int | None = None, bias: bool = True) -> Params:
+    """Multi-head attention with separate q/k/v/out projections (d_kv: width of the key/value inputs)."""
+    d_kv = d if d_kv is None else d_kv
+    kq, kk, kv, ko = jax.random.split(key, 4)
+    return {"q": dense_init(kq, d, d, bias=bias), "k": dense_init(kk, d_kv, d, bias=bias),
+            "v": dense_init(kv, d_kv, d, bias=bias), "out": dense_init(ko, d, d, bias=bias)}
+
+
+def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=None,
+              dropout_rate: float = 0.0, key=None, train: bool = False):
+    """Scaled dot-product multi-head attention.
+
+    q_in [..., T, D]; k_in [..., S, Dk] (defaults to q_in: self-attention); v_in defaults to k_in, so a caller
+    can add positions to queries and keys only, as the dit-policy encoder does. mask: bool broadcastable to
+    [..., heads, T, S], True = attend.
+    """
+    k_in = q_in if k_in is None else k_in
+    v_in = k_in if v_in is None else v_in
+    d = params["q"]["w"].shape[1]
+    if d % heads:
+        raise ValueError(f"attention: width {d} is not divisible by {heads} heads")
+    dh = d // heads
+
+    def split(x):  # [..., T, D] -> [..., T, H, Dh]
+        return x.reshape(*x.shape[:-1], heads, dh)
+
+    q, k, v = split(dense(params["q"], q_in)), split(dense(params["k"], k_in)), split(dense(params["v"], v_in))
+    use_dropout = train and dropout_rate > 0.0
+    if not use_dropout and q.ndim == 4:
+        out = jax.nn.dot_product_attention(q, k, v, mask=mask)
+    else:
+        logits = jnp.einsum("...thd,...shd->...hts", q, k).astype(jnp.float32) / math.sqrt(dh)
+        if mask is not None:
+            logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+        probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+        probs = dropout(probs, dropout_rate, key=key, train=use_dropout)
+        out = jnp.einsum("...hts,...shd->...thd", probs, v)
+    return dense(params["out"], out.reshape(*out.shape[:-2], d))
+
+
+# ----------------------------------------------------------------------------------------------- MLP
+
+def gelu_tanh(x):
+    return jax.nn.gelu(x, approximate=True)
+
+
+def gelu_exact(x):
+    return jax.nn.gelu(x, approximate=False)
+
+
+def mlp_init(key, d_in: int, d_hidden: int, d_out: int | None = None) -> Params:
+    k1, k2 = jax.random.split(key)
+    return {"fc1": dense_init(k1, d_in, d_hidden), "fc2": dense_init(k2, d_hidden, d_in if d_out is None else d_out)}
+
+
+def mlp(params: Params, x, *, activation: Callable = gelu_tanh, dropout_rate: float = 0.0,
+        key=None, train: bool = False):
+    """Two-layer MLP (tanh-GELU by default) with dropout after the activation."""
+    h = activation(dense(params["fc1"], x))
+    h = dropout(h, dropout_rate, key=key, train=train)
+    return dense(params["fc2"], h)
+
+
+# ----------------------------------------------------------------------------------------------- positions
+
+def sinusoidal_table(n: int, d: int, *, max_period: float = 10000.0):
+    """Fixed sin/cos positional table [n, d] (Vaswani et al. 2017): even dims sin, odd dims cos."""
+    if d % 2:
+        raise ValueError(f"sinusoidal_table: width {d} must be even")
+    pos = jnp.arange(n, dtype=jnp.float32)[:, None]
+    freq = jnp.exp(-math.log(max_period) * jnp.arange(0, d, 2, dtype=jnp.float32) / d)
+    table = jnp.zeros((n, d), jnp.float32)
+    table = table.at[:, 0::2].set(jnp.sin(pos * freq))
+    return table.at[:, 1::2].set(jnp.cos(pos * freq))
+
+
+def learned_positions_init(key, n: int, d: int, *, std: float = 0.02) -> Params:
+    return {"pos": std * jax.random.normal(key, (n, d), jnp.float32)}
+
+
+def learned_positions(params: Params, x_BND):
+    """Add learned positions [N, D] to tokens [..., N, D]."""
+    n = x_BND.shape[-2]
+    if params["pos"].shape[0] != n:
+        raise ValueError(f"learned_positions: table has {params['pos'].shape[0]} positions, input has {n} tokens")
+    return x_BND + params["pos"].astype(x_BND.dtype)
+
+
+# ----------------------------------------------------------------------------------------------- FiLM
+
+def film_init(key, cond_dim: int, channels: int) -> Params:
+    """FiLM (Perez et al. 2018) as Octo's ResNet: zero-initialised projections, so FiLM starts as the identity."""
+    del key
+    return {"scale": dense_init(jax.random.PRNGKey(0), cond_dim, channels, init="zeros"),
+            "shift": dense_init(jax.random.PRNGKey(0), cond_dim, channels, init="zeros")}
+
+
+def film(params: Params, x_NHWC, cond_NG):
+    """x * (1 + scale(cond)) + shift(cond), broadcast over the spatial axes."""
+    scale = dense(params["scale"], cond_NG.astype(x_NHWC.dtype))[:, None, None, :]
+    shift = dense(params["shift"], cond_NG.astype(x_NHWC.dtype))[:, None, None, :]
+    return x_NHWC * (1 + scale) + shift
+
+
+# ----------------------------------------------------------------------------------------------- utilities
+
+def count_params(params) -> int:
+    """Total number of scalar parameters in a pytree."""
+    return int(sum(x.size for x in jax.tree_util.tree_leaves(params)))
+
+
+def cast_tree(tree, dtype):
+    """Cast every floating leaf of a pytree (used for bf16 compute with f32 master params)."""
+    return jax.tree_util.tree_map(lambda x: x.astype(dtype) if jnp.issubdtype(x.dtype, jnp.floating) else x, tree)
