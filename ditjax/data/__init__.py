@@ -1,5 +1,7 @@
 """Demonstration data: MCAP episodes, ROS 2 import, cached datasets, normalisation, augmentation."""
 
+from ditjax.data.augment import augment, augment_cameras
+from ditjax.data.dataset import Dataset, batch_indices, build_cache, iterate, load_dataset
 from ditjax.data.episode import (
     Episode,
     EpisodeError,
@@ -10,3 +12,4 @@ from ditjax.data.episode import (
     read_episode_info,
     write_episode,
 )
+from ditjax.data.normalize import NormStats, compute_stats, normalize, stats_from_dict, stats_to_dict, unnormalize

@@ -1,0 +1,350 @@
+"""Training data: a memory-mapped cache of decoded episodes, batch sampling, deterministic order, prefetch.
+
+Cache folder contents (all written by ``build_cache``):
+    images_<camera>.npy  uint8[N, H, W, 3] at training resolution (np.lib.format memory maps)
+    proprio.npy          float32[N, P]           actions.npy   float32[N, A]
+    episode_starts.npy   int64[E + 1]  (episode e owns steps starts[e] .. starts[e+1]-1)
+    instruction_ids.npy  int32[N]      (index into manifest["instructions"])
+    manifest.json        source files (name, size, mtime), image size, cameras, skipped files, stats
+The manifest is written last, atomically: a folder with a manifest is a complete cache. It is reused while the
+source files and arguments match, and rebuilt otherwise.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import os
+import pathlib
+import queue
+import threading
+import uuid
+import warnings
+
+import cv2
+import numpy as np
+
+from ditjax.data.episode import EpisodeError, episode_paths, read_episode, read_episode_info
+from ditjax.data.normalize import NormStats, compute_stats, normalize, stats_from_dict, stats_to_dict
+
+CACHE_VERSION = 1
+MANIFEST = "manifest.json"
+
+
+def _image_size(image_size) -> tuple[int, int]:
+    if isinstance(image_size, int):
+        return (image_size, image_size)
+    h, w = image_size
+    return (int(h), int(w))
+
+
+def _source_key(paths) -> list:
+    return [[p.name, p.stat().st_size, p.stat().st_mtime_ns] for p in paths]
+
+
+def _atomic_save(path: pathlib.Path, array: np.ndarray):
+    tmp = path.with_name(f".{path.name}.tmp-{uuid.uuid4().hex[:8]}")
+    try:
+        with open(tmp, "wb") as f:  # a file object: np.save would otherwise append ".npy" to the name
+            np.save(f, array, allow_pickle=False)
+        os.replace(tmp, path)
+    finally:
+        if tmp.exists():
+            tmp.unlink()
+
+
+def _resize(frames_THWC: np.ndarray, hw) -> np.ndarray:
+    if frames_THWC.shape[1:3] == tuple(hw):
+        return frames_THWC
+    h, w = hw
+    shrink = h <= frames_THWC.shape[1] and w <= frames_THWC.shape[2]
+    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR  # INTER_AREA for downscaling, as the reference
+    return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames_THWC])
+
+
+def _warn_skipped(skipped):
+    if skipped:
+        listing = "\n  ".join(f"{name}: {why}" for name, why in skipped)
+        warnings.warn(f"skipped {len(skipped)} bad episode(s):\n  {listing}", stacklevel=3)
+
+
+def build_cache(data_dir, cache_dir, image_size, cameras=None, skip_bad: bool = False) -> pathlib.Path:
+    """Decodes every episode of ``data_dir`` once into ``cache_dir`` (reused if up to date); -> cache_dir."""
+    data_dir, cache_dir = pathlib.Path(data_dir), pathlib.Path(cache_dir)
+    hw = _image_size(image_size)
+    paths = episode_paths(data_dir)
+    if not paths:
+        raise FileNotFoundError(f"no episode files (*.mcap) in {str(data_dir)!r}")
+    key = {"version": CACHE_VERSION, "sources": _source_key(paths), "image_size": list(hw),
+           "cameras": None if cameras is None else list(cameras)}
+    manifest_path = cache_dir / MANIFEST
+    if manifest_path.is_file():
+        try:
+            manifest = json.loads(manifest_path.read_text())
+        except ValueError:
+            manifest = {}
+        if manifest.get("key") == key:
+            if manifest["skipped"] and not skip_bad:
+                raise EpisodeError("bad episodes in the dataset (pass skip_bad=True to train without them):\n  "
+                                   + "\n  ".join(f"{n}: {w}" for n, w in manifest["skipped"]))
+            _warn_skipped(manifest["skipped"])
+            return cache_dir
+
+    # Pass 1: headers only, to size the arrays and fix cameras and dims.
+    skipped, infos = [], []
+    for p in paths:
+        try:
+            infos.append(read_episode_info(p))
+        except EpisodeError as e:
+            if not skip_bad:
+                raise
+            skipped.append((p.name, str(e)))
+    if not infos:
+        raise EpisodeError(f"no readable episode in {str(data_dir)!r}")
+    cams = tuple(infos[0].cameras if cameras is None else cameras)
+    first = infos[0]
+    good = []
+    for info in infos:
+        problem = None
+        if not set(cams) <= set(info.cameras):
+            problem = f"has cameras {list(info.cameras)}, the dataset uses {list(cams)}"
+        elif (info.proprio_dim, info.action_dim) != (first.proprio_dim, first.action_dim):
+            problem = (f"has proprio/action dims {info.proprio_dim}/{info.action_dim}, the first episode "
+                       f"{pathlib.Path(first.path).name} has {first.proprio_dim}/{first.action_dim}")
+        if problem is None:
+            good.append(info)
+        elif skip_bad:
+            skipped.append((pathlib.Path(info.path).name, problem))
+        else:
+            raise EpisodeError(f"{info.path}: {problem}")
+    capacity = sum(i.num_steps for i in good)
+
+    cache_dir.mkdir(parents=True, exist_ok=True)
+    if manifest_path.exists():
+        manifest_path.unlink()  # the cache is invalid from here until the new manifest lands
+    tag = uuid.uuid4().hex[:8]
+    tmp_images = {c: cache_dir / f".images_{c}.npy.tmp-{tag}" for c in cams}
+    try:
+        images = {c: np.lib.format.open_memmap(tmp_images[c], mode="w+", dtype=np.uint8, shape=(capacity, *hw, 3))
+                  for c in cams}
+        proprio, actions, instr_ids, starts, instructions = [], [], [], [0], {}
+        # Pass 2: decode, resize, write. A file that passed pass 1 can still fail here (bad JPEG, wrong counts).
+        for info in good:
+            try:
+                ep = read_episode(info.path, cameras=cams)
+            except EpisodeError as e:
+                if not skip_bad:
+                    raise
+                skipped.append((pathlib.Path(info.path).name, str(e)))
+                continue
+            lo, T = starts[-1], ep.num_steps
+            for c in cams:
+                images[c][lo:lo + T] = _resize(ep.images[c], hw)
+            proprio.append(ep.proprio)
+            actions.append(ep.actions)
+            instr_ids.append(np.full(T, instructions.setdefault(ep.instruction, len(instructions)), np.int32))
+            starts.append(lo + T)
+        if len(starts) == 1:
+            raise EpisodeError(f"no readable episode in {str(data_dir)!r}")
+        for c in cams:
+            images[c].flush()
+            del images[c]
+            os.replace(tmp_images[c], cache_dir / f"images_{c}.npy")
+    finally:
+        for t in tmp_images.values():
+            if t.exists():
+                t.unlink()
+    proprio, actions = np.concatenate(proprio), np.concatenate(actions)
+    _atomic_save(cache_dir / "proprio.npy", proprio)
+    _atomic_save(cache_dir / "actions.npy", actions)
+    _atomic_save(cache_dir / "episode_starts.npy", np.asarray(starts, np.int64))
+    _atomic_save(cache_dir / "instruction_ids.npy", np.concatenate(instr_ids))
+    stats = {"proprio": compute_stats(proprio, "gaussian"), "actions": compute_stats(actions, "minmax")}
+    manifest = {"key": key, "num_steps": int(starts[-1]), "num_episodes": len(starts) - 1, "cameras": list(cams),
+                "image_size": list(hw), "proprio_dim": int(proprio.shape[1]), "action_dim": int(actions.shape[1]),
+                "fps": first.fps, "robot": first.robot, "instructions": list(instructions),
+                "skipped": skipped, "stats": stats_to_dict(stats)}
+    tmp = cache_dir / f".{MANIFEST}.tmp-{tag}"
+    tmp.write_text(json.dumps(manifest, indent=1))
+    os.replace(tmp, manifest_path)
+    _warn_skipped(skipped)
+    return cache_dir
+
+
+class Dataset:
+    """A cache folder opened for sampling (images stay memory-mapped; proprio/actions are held normalised)."""
+
+    def __init__(self, cache_dir, chunk: int, stats: dict[str, NormStats] | None = None):
+        self.cache_dir = pathlib.Path(cache_dir)
+        manifest_path = self.cache_dir / MANIFEST
+        if not manifest_path.is_file():
+            raise FileNotFoundError(f"{manifest_path} missing: {str(self.cache_dir)!r} is not a complete cache "
+                                    "(build it with build_cache)")
+        if chunk < 1:
+            raise ValueError(f"chunk (action horizon) must be >= 1, got {chunk}")
+        self.manifest = json.loads(manifest_path.read_text())
+        self.chunk = int(chunk)
+        self.cameras = tuple(self.manifest["cameras"])
+        self.image_size = tuple(self.manifest["image_size"])
+        self.instructions = tuple(self.manifest["instructions"])
+        self.fps = self.manifest["fps"]
+        # Stats of a checkpoint can be passed in so fine-tuning keeps the original scaling.
+        self.stats = stats if stats is not None else stats_from_dict(self.manifest["stats"])
+        n = self.manifest["num_steps"]
+        self.images = {c: np.load(self.cache_dir / f"images_{c}.npy", mmap_mode="r")[:n] for c in self.cameras}
+        self.episode_starts = np.load(self.cache_dir / "episode_starts.npy")
+        self.instruction_ids = np.load(self.cache_dir / "instruction_ids.npy")
+        self.proprio = normalize(self.stats["proprio"], np.load(self.cache_dir / "proprio.npy"))
+        self.actions = normalize(self.stats["actions"], np.load(self.cache_dir / "actions.npy"))
+        self._episode_end = np.repeat(self.episode_starts[1:], np.diff(self.episode_starts))  # per step
+
+    def __len__(self) -> int:
+        return int(self.episode_starts[-1])
+
+    @property
+    def num_episodes(self) -> int:
+        return len(self.episode_starts) - 1
+
+    def sample(self, indices) -> dict:
+        """Batch at steps ``indices``: images at t, proprio at t, action chunk t..t+chunk-1 with its mask."""
+        idx_B = np.asarray(indices, np.int64)
+        if idx_B.ndim != 1 or (idx_B.size and (idx_B.min() < 0 or idx_B.max() >= len(self))):
+            raise IndexError(f"indices must be a 1-D array in [0, {len(self)}), got {indices!r}")
+        steps_BH = idx_B[:, None] + np.arange(self.chunk)[None, :]
+        end_B1 = self._episode_end[idx_B][:, None]
+        mask_BH = steps_BH < end_B1
+        # Past the episode end the target repeats the last action (as the reference does) and is masked out.
+        steps_BH = np.minimum(steps_BH, end_B1 - 1)
+        # Memory-mapped reads are fastest in ascending order.
+        order = np.argsort(idx_B, kind="stable")
+        inverse = np.empty_like(order)
+        inverse[order] = np.arange(len(order))
+        images = {c: np.asarray(m[idx_B[order]])[inverse] for c, m in self.images.items()}
+        return {"images": images, "proprio": self.proprio[idx_B], "actions": self.actions[steps_BH],
+                "action_mask": mask_BH, "instruction": self.instruction_ids[idx_B]}
+
+
+def load_dataset(data_dir, *, image_size, chunk: int, cameras=None, cache_dir=None, skip_bad: bool = False,
+                 stats=None) -> Dataset:
+    """Builds (or reuses) the cache of ``data_dir`` and opens it; cache defaults to DATA_DIR/.ditjax_cache."""
+    cache_dir = pathlib.Path(data_dir) / ".ditjax_cache" if cache_dir is None else cache_dir
+    return Dataset(build_cache(data_dir, cache_dir, image_size, cameras=cameras, skip_bad=skip_bad), chunk, stats)
+
+
+# ----------------------------------------------------------------------------------------------- order
+
+
+@functools.lru_cache(maxsize=4)
+def _permutation(seed: int, epoch: int, n: int) -> np.ndarray:
+    perm = np.random.default_rng([seed, epoch]).permutation(n)
+    perm.setflags(write=False)
+    return perm
+
+
+def batch_indices(seed: int, step: int, batch_size: int, num_samples: int) -> np.ndarray:
+    """Sample indices of training step ``step``: a pure function of its arguments.
+
+    Steps walk through a fresh permutation of all samples per epoch (epoch e uses default_rng([seed, e])); a
+    batch that crosses an epoch boundary takes the rest of one permutation and the start of the next.
+    """
+    if num_samples < 1 or batch_size < 1 or step < 0:
+        raise ValueError(f"need num_samples >= 1, batch_size >= 1, step >= 0; got {num_samples}, {batch_size}, {step}")
+    position, remaining, out = step * batch_size, batch_size, []
+    while remaining:
+        epoch, offset = divmod(position, num_samples)
+        take = min(remaining, num_samples - offset)
+        out.append(_permutation(int(seed), epoch, int(num_samples))[offset:offset + take])
+        position, remaining = position + take, remaining - take
+    return np.concatenate(out)
+
+
+# ----------------------------------------------------------------------------------------------- prefetch
+
+
+class _Prefetcher:
+    """Iterator over batches of steps start_step, start_step+1, ... produced by a background thread."""
+
+    def __init__(self, dataset, batch_size, seed, start_step, sharding, prefetch, num_steps):
+        import jax  # only needed here; keeps the cache/sampler usable without initialising a backend
+
+        self._jax, self._sharding = jax, sharding
+        self._queue = queue.Queue(maxsize=max(1, int(prefetch)))
+        self._stop = threading.Event()
+        n_proc, proc = jax.process_count(), jax.process_index()
+        if batch_size % n_proc:
+            raise ValueError(f"global batch size {batch_size} must divide by the {n_proc} processes")
+        local = batch_size // n_proc
+        stop_at = None if num_steps is None else start_step + num_steps
+
+        def work():
+            step = start_step
+            try:
+                while not self._stop.is_set() and (stop_at is None or step < stop_at):
+                    # Every process draws the global batch order and keeps its own slice.
+                    idx = batch_indices(seed, step, batch_size, len(dataset))[proc * local:(proc + 1) * local]
+                    item = self._to_device(dataset.sample(idx))
+                    while not self._stop.is_set():
+                        try:
+                            self._queue.put((step, item), timeout=0.1)
+                            break
+                        except queue.Full:
+                            continue
+                    step += 1
+                self._put_final(StopIteration())
+            except BaseException as e:  # surfaced in the consumer's thread
+                self._put_final(e)
+
+        self._thread = threading.Thread(target=work, name="ditjax-prefetch", daemon=True)
+        self._thread.start()
+
+    def _put_final(self, item):
+        while not self._stop.is_set():
+            try:
+                self._queue.put((None, item), timeout=0.1)
+                return
+            except queue.Full:
+                continue
+
+    def _to_device(self, batch):
+        jax = self._jax
+        if self._sharding is None:
+            return batch
+        if jax.process_count() == 1:
+            return jax.device_put(batch, self._sharding)
+        return jax.tree_util.tree_map(lambda x: jax.make_array_from_process_local_data(self._sharding, x), batch)
+
+    def __iter__(self):
+        return self
+
+    def __next__(self):
+        step, item = self._queue.get()
+        if step is None:
+            self._stop.set()
+            if isinstance(item, StopIteration):
+                raise StopIteration
+            raise item
+        return item
+
+    def close(self):
+        self._stop.set()
+        self._thread.join(timeout=5)
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+
+    def __del__(self):
+        self._stop.set()
+
+
+def iterate(dataset: Dataset, batch_size: int, seed: int, start_step: int = 0, sharding=None, prefetch: int = 2,
+            num_steps: int | None = None) -> _Prefetcher:
+    """Batches for steps start_step, start_step+1, ... (forever, or ``num_steps``), prepared in a thread.
+
+    ``batch_size`` is global; with several processes each loads its slice. With ``sharding`` (e.g.
+    NamedSharding(mesh, P("data"))) batches arrive as device arrays laid out by it. Close it (or use it as a
+    context manager) to stop the thread.
+    """
+    return _Prefetcher(dataset, batch_size, seed, start_step, sharding, prefetch, num_steps)
