@@ -338,9 +338,26 @@ def test_prefetch_puts_batches_on_device(dataset):
 
 
 def test_prefetch_surfaces_loader_errors(dataset):
-    with pytest.raises(ValueError, match="must divide|batch_size"):
-        list(iterate(dataset, 0, seed=0, num_steps=1))
+    class FailsOnSecondBatch:
+        calls = 0
 
+        def __len__(self):
+            return len(dataset)
+
+        def sample(self, idx):
+            self.calls += 1
+            if self.calls == 2:
+                raise OSError("disk went away")
+            return dataset.sample(idx)
+
+    it = iterate(FailsOnSecondBatch(), 2, seed=0)
+    next(it)
+    with pytest.raises(OSError, match="disk went away"):
+        next(it)
+    with pytest.raises(StopIteration):
+        next(it)
+    with pytest.raises(ValueError, match="batch_size 0 must be positive"):
+        iterate(dataset, 0, seed=0)
 
 # ----------------------------------------------------------------------------------------------- augmentation
 

@@ -261,68 +261,74 @@ def batch_indices(seed: int, step: int, batch_size: int, num_samples: int) -> np
 # ----------------------------------------------------------------------------------------------- prefetch
 
 
+def _put(q: queue.Queue, stop: threading.Event, item) -> bool:
+    """Puts ``item`` unless ``stop`` is set first; -> whether it was put."""
+    while not stop.is_set():
+        try:
+            q.put(item, timeout=0.1)
+            return True
+        except queue.Full:
+            continue
+    return False
+
+
+def _produce(q, stop, dataset, batch_size, seed, start_step, stop_at, to_device):
+    """Worker loop; it holds no reference to the iterator, so an abandoned iterator is collected and stops it."""
+    import jax
+
+    n_proc, proc = jax.process_count(), jax.process_index()
+    local = batch_size // n_proc
+    step = start_step
+    try:
+        while not stop.is_set() and (stop_at is None or step < stop_at):
+            # Every process draws the same global batch order and loads only its own slice.
+            idx = batch_indices(seed, step, batch_size, len(dataset))[proc * local:(proc + 1) * local]
+            if not _put(q, stop, (step, to_device(dataset.sample(idx)))):
+                return
+            step += 1
+        _put(q, stop, (None, StopIteration()))
+    except BaseException as e:  # re-raised in the consumer's thread
+        _put(q, stop, (None, e))
+
+
 class _Prefetcher:
     """Iterator over batches of steps start_step, start_step+1, ... produced by a background thread."""
 
     def __init__(self, dataset, batch_size, seed, start_step, sharding, prefetch, num_steps):
-        import jax  # only needed here; keeps the cache/sampler usable without initialising a backend
+        import jax  # only needed here; keeps the cache and sampler usable without initialising a backend
 
-        self._jax, self._sharding = jax, sharding
+        n_proc = jax.process_count()
+        if batch_size < 1 or batch_size % n_proc:
+            raise ValueError(f"global batch_size {batch_size} must be positive and divide by the {n_proc} processes")
+        if sharding is None:
+            to_device = lambda batch: batch  # noqa: E731
+        elif n_proc == 1:
+            to_device = functools.partial(jax.device_put, device=sharding)
+        else:
+            to_device = functools.partial(jax.tree_util.tree_map,
+                                          lambda x: jax.make_array_from_process_local_data(sharding, x))
+        self.step = start_step  # step of the next batch returned
         self._queue = queue.Queue(maxsize=max(1, int(prefetch)))
         self._stop = threading.Event()
-        n_proc, proc = jax.process_count(), jax.process_index()
-        if batch_size % n_proc:
-            raise ValueError(f"global batch size {batch_size} must divide by the {n_proc} processes")
-        local = batch_size // n_proc
         stop_at = None if num_steps is None else start_step + num_steps
-
-        def work():
-            step = start_step
-            try:
-                while not self._stop.is_set() and (stop_at is None or step < stop_at):
-                    # Every process draws the global batch order and keeps its own slice.
-                    idx = batch_indices(seed, step, batch_size, len(dataset))[proc * local:(proc + 1) * local]
-                    item = self._to_device(dataset.sample(idx))
-                    while not self._stop.is_set():
-                        try:
-                            self._queue.put((step, item), timeout=0.1)
-                            break
-                        except queue.Full:
-                            continue
-                    step += 1
-                self._put_final(StopIteration())
-            except BaseException as e:  # surfaced in the consumer's thread
-                self._put_final(e)
-
-        self._thread = threading.Thread(target=work, name="ditjax-prefetch", daemon=True)
+        self._thread = threading.Thread(
+            target=_produce, name="ditjax-prefetch", daemon=True,
+            args=(self._queue, self._stop, dataset, batch_size, seed, start_step, stop_at, to_device))
         self._thread.start()
-
-    def _put_final(self, item):
-        while not self._stop.is_set():
-            try:
-                self._queue.put((None, item), timeout=0.1)
-                return
-            except queue.Full:
-                continue
-
-    def _to_device(self, batch):
-        jax = self._jax
-        if self._sharding is None:
-            return batch
-        if jax.process_count() == 1:
-            return jax.device_put(batch, self._sharding)
-        return jax.tree_util.tree_map(lambda x: jax.make_array_from_process_local_data(self._sharding, x), batch)
 
     def __iter__(self):
         return self
 
     def __next__(self):
+        if self._stop.is_set() and self._queue.empty():
+            raise StopIteration
         step, item = self._queue.get()
         if step is None:
             self._stop.set()
             if isinstance(item, StopIteration):
                 raise StopIteration
             raise item
+        self.step = step + 1
         return item
 
     def close(self):
@@ -336,7 +342,8 @@ class _Prefetcher:
         self.close()
 
     def __del__(self):
-        self._stop.set()
+        if hasattr(self, "_stop"):  # absent when __init__ refused its arguments
+            self._stop.set()
 
 
 def iterate(dataset: Dataset, batch_size: int, seed: int, start_step: int = 0, sharding=None, prefetch: int = 2,

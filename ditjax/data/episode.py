@@ -336,6 +336,7 @@ def read_episode(path, *, cameras=None) -> Episode:
         frames = {c: [] for c in wanted}
         vectors = {PROPRIO_TOPIC: [], ACTION_TOPIC: []}
         times = {topic: [] for topic in (*topics, *vectors)}
+        topic = "?"
         try:
             for _, channel, message in reader.iter_messages(topics=list(times)):
                 topic = channel.topic
@@ -351,6 +352,8 @@ def read_episode(path, *, cameras=None) -> Episode:
                     frames[cam].append(_decode_image(msg["data"], path, cam, len(frames[cam])))
         except EpisodeError:
             raise
+        except (KeyError, TypeError) as e:
+            raise EpisodeError(f"{path}: a {topic} message lacks the field {e} or has the wrong type") from None
         except Exception as e:
             raise EpisodeError(f"{path}: reading messages failed, the file is corrupt or truncated "
                                f"({type(e).__name__}: {e})") from None

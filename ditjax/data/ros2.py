@@ -324,6 +324,8 @@ def import_bag(bag, topic_map: TopicMap, *, fps: float, task: str = "", instruct
                                f"{COMPRESSED_IMAGE} or {IMAGE}")
     start = max(ts[0] for ts in times.values())
     end = min(ts[-1] for ts in times.values())
+    if end < start:
+        raise EpisodeError(f"{where}: the mapped topics do not overlap in time (one ends before another starts)")
     ticks = start + np.round(np.arange(int((end - start) * fps / 1e9) + 1) * (1e9 / fps)).astype(np.int64)
     ticks = ticks[ticks <= end]
     # Zero-order hold: the latest sample at or before each tick.
