@@ -1,0 +1,111 @@
+"""Cosine-schedule DDPM training and deterministic DDIM sampling, numerically matching the diffusers scheduler
+the reference uses: `DDIMScheduler(num_train_timesteps=100, beta_schedule="squaredcos_cap_v2", clip_sample=True,
+set_alpha_to_one=True, steps_offset=0, prediction_type="epsilon")`, stepped with eta=0.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass(frozen=True)
+class Schedule:
+    """Per-timestep noise schedule arrays, each float32[T]."""
+    betas: jax.Array
+    alphas: jax.Array
+    alphas_cumprod: jax.Array
+
+    @property
+    def num_timesteps(self) -> int:
+        return int(self.betas.shape[0])
+
+
+def cosine_schedule(num_timesteps: int = 100, *, max_beta: float = 0.999) -> Schedule:
+    """Nichol & Dhariwal (2021) cosine schedule, as diffusers' `squaredcos_cap_v2` (betas_for_alpha_bar)."""
+    if num_timesteps < 1:
+        raise ValueError(f"cosine_schedule: num_timesteps must be >= 1, got {num_timesteps}")
+
+    def alpha_bar(t):
+        return math.cos((t + 0.008) / 1.008 * math.pi / 2) ** 2
+
+    # diffusers builds the betas in Python floats, then float32; alphas and the cumulative product are float32.
+    betas = np.array([min(1 - alpha_bar((i + 1) / num_timesteps) / alpha_bar(i / num_timesteps), max_beta)
+                      for i in range(num_timesteps)], dtype=np.float32)
+    alphas = (np.float32(1.0) - betas).astype(np.float32)
+    alphas_cumprod = np.cumprod(alphas, dtype=np.float32)
+    return Schedule(jnp.asarray(betas), jnp.asarray(alphas), jnp.asarray(alphas_cumprod))
+
+
+def _per_example(v_B, x):
+    """Broadcast a per-example value [B] against x [B, ...]."""
+    return v_B.reshape(v_B.shape + (1,) * (x.ndim - 1)).astype(x.dtype)
+
+
+def q_sample(schedule: Schedule, x0, t_B, noise):
+    """Forward process x_t = sqrt(abar_t) x0 + sqrt(1 - abar_t) noise (diffusers `add_noise`)."""
+    abar = schedule.alphas_cumprod[t_B]
+    return _per_example(jnp.sqrt(abar), x0) * x0 + _per_example(jnp.sqrt(1.0 - abar), x0) * noise
+
+
+def masked_mse(pred_BTA, target_BTA, mask_BT):
+    """Mean squared error over the valid (mask != 0) chunk steps only; zero if no step is valid.
+
+    Normalised by the number of valid elements, so a padded tail neither adds to nor dilutes the loss.
+    """
+    mask = mask_BT.astype(jnp.float32)[..., None]
+    sq = jnp.square(pred_BTA.astype(jnp.float32) - target_BTA.astype(jnp.float32))
+    n_valid = mask.sum() * pred_BTA.shape[-1]
+    return (sq * mask).sum() / jnp.maximum(n_valid, 1.0)
+
+
+def ddim_timesteps(num_train_timesteps: int, num_steps: int) -> np.ndarray:
+    """Descending DDIM timesteps, as diffusers `set_timesteps` with "leading" spacing and steps_offset=0."""
+    if not 1 <= num_steps <= num_train_timesteps:
+        raise ValueError(f"ddim_timesteps: steps must be in [1, {num_train_timesteps}] (the training "
+                         f"timesteps), got {num_steps}; pass a smaller steps= to sample")
+    ratio = num_train_timesteps // num_steps
+    return (np.arange(0, num_steps) * ratio).round()[::-1].astype(np.int32)
+
+
+def ddim_step(schedule: Schedule, x_t, eps, t, t_prev, *, clip: float | None = 1.0):
+    """One deterministic (eta=0) DDIM update x_t -> x_{t_prev} from predicted noise `eps`.
+
+    t, t_prev: scalar int timesteps (may be traced); a negative t_prev is the last step, with alpha_prev = 1
+    (set_alpha_to_one). The predicted x0 is clipped to [-clip, clip] (clip_sample) but eps is not re-derived
+    from it (diffusers' default use_clipped_model_output=False).
+    """
+    abar_t = schedule.alphas_cumprod[t]
+    abar_prev = jnp.where(t_prev >= 0, schedule.alphas_cumprod[jnp.maximum(t_prev, 0)], 1.0)
+    x_t32, eps32 = x_t.astype(jnp.float32), eps.astype(jnp.float32)
+    x0 = (x_t32 - jnp.sqrt(1.0 - abar_t) * eps32) / jnp.sqrt(abar_t)
+    if clip is not None:
+        x0 = jnp.clip(x0, -clip, clip)
+    return (jnp.sqrt(abar_prev) * x0 + jnp.sqrt(1.0 - abar_prev) * eps32).astype(x_t.dtype)
+
+
+def ddim_sample(eps_fn: Callable, schedule: Schedule, x_T, key, *, steps: int, clip: float | None = 1.0):
+    """Run K DDIM steps from x_T as one `lax.scan` over descending timesteps with (x, key) as the carry.
+
+    eps_fn(x_t, t_B int32[B], key) -> predicted noise like x_t. Returns x_0.
+    """
+    T = schedule.num_timesteps
+    ts = ddim_timesteps(T, steps)
+    ts_prev = ts - T // steps  # diffusers: prev_timestep = t - T // K; the last one is negative
+    batch = x_T.shape[0]
+
+    def body(carry, t_pair):
+        x, k = carry
+        k, k_step = jax.random.split(k)
+        t, t_prev = t_pair
+        eps = eps_fn(x, jnp.full((batch,), t, jnp.int32), k_step)
+        return (ddim_step(schedule, x, eps, t, t_prev, clip=clip), k), None
+
+    (x0, _), _ = jax.lax.scan(body, (x_T, key), (jnp.asarray(ts), jnp.asarray(ts_prev, jnp.int32)))
+    return x0

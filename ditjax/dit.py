@@ -1,0 +1,137 @@
+"""The DiT-Block noise network eps_theta(x_k, k, obs tokens): an observation encoder and an action decoder.
+
+Structure and sizes follow `_DiTNoiseNet` in SudeepDasari/dit-policy (data4robotics/models/diffusion.py):
+encoder of L post-norm self-attention blocks returning every layer's output; decoder of L blocks where block i
+is conditioned on encoder layer i (adaLN-Zero by default, ablations in `dit_decoder`); sinusoidal time
+embedding + SiLU MLP; action tokens = MLP(noisy chunk) + learned positions; adaLN final layer.
+
+`cfg` is a `ditjax.PolicyConfig` (fields used: d_model, heads, ffn_dim, enc_layers, dec_layers, dropout,
+obs_pos, decoder, time_dim, action_dim, chunk).
+
+Param map, our path -> reference key (under `noise_net.`), where not the same name:
+  dec_pos [chunk, d]                  -> dec_pos [chunk, 1, d]
+  enc_pos [N, d] (obs_pos="learned")  -> none (the release adds a fixed sinusoidal table to queries/keys)
+  time_net/fc1, time_net/fc2          -> time_net.out_net.0, time_net.out_net.2
+                                         (time_net.w, a frozen frequency vector, is recomputed, not stored)
+  ac_proj/fc1, ac_proj/fc2            -> ac_proj.0, ac_proj.2
+  encoder/i/..., decoder/i/...        -> encoder.layers.i..., decoder.layers.i...
+  .../self_attn/{q,k,v}               -> .../self_attn.in_proj_weight rows [0:d], [d:2d], [2d:3d] (transposed)
+  .../self_attn/out                   -> .../self_attn.out_proj
+  .../norm*/scale                     -> .../norm*.weight
+  eps_out/adaLN_modulation            -> eps_out.adaLN_modulation.1 (output halves: shift, then scale)
+  eps_out/linear                      -> eps_out.linear
+Dense weights are [in, out] (torch's transposed).
+"""
+
+from __future__ import annotations
+
+import math
+
+import jax
+import jax.numpy as jnp
+
+from ditjax import nn
+from ditjax.dit_decoder import DECODERS, block_apply, block_init, post_norm_block, post_norm_block_init, split_keys
+
+OBS_POS = ("sinusoidal", "learned")
+
+
+# ----------------------------------------------------------------------------------------------- time embedding
+
+def time_frequencies(time_dim: int):
+    """The reference's `_TimeNetwork.w`: exp(-i * ln(10000) / (half - 1)), i < half = time_dim / 2."""
+    half = time_dim // 2
+    return jnp.exp(-jnp.arange(half, dtype=jnp.float32) * (math.log(10000.0) / (half - 1)))
+
+
+def time_embedding(params, t_B, time_dim: int, dtype=jnp.float32):
+    """[cos(t w), sin(t w)] (cos first, as the reference) -> Linear -> SiLU -> Linear."""
+    x = t_B.astype(jnp.float32)[:, None] * time_frequencies(time_dim)[None]
+    feats = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=-1).astype(dtype)
+    return nn.dense(params["fc2"], jax.nn.silu(nn.dense(params["fc1"], feats)))
+
+
+# ----------------------------------------------------------------------------------------------- final layer
+
+def final_layer_init(key, d: int, out_dim: int, *, zero: bool = True):
+    km, kl = jax.random.split(key)
+    # The reference's x * scale(c) + shift(c) has no "1 +", so zeroing the modulation as well would make every
+    # gradient of this layer except the output bias exactly zero forever. We zero the output projection instead:
+    # the network still outputs exactly 0 at init and all weights train. (The reference never calls
+    # eps_out.reset_parameters(), so it runs with torch's default init; zero=False reproduces that.)
+    return {"adaLN_modulation": nn.dense_init(km, d, 2 * d, init="torch"),
+            "linear": nn.dense_init(kl, d, out_dim, init="zeros" if zero else "torch")}
+
+
+def final_layer(params, x_BTD, cond_BD):
+    """adaLN output head; like the reference it applies no LayerNorm before the modulation."""
+    shift, scale = jnp.split(nn.dense(params["adaLN_modulation"], jax.nn.silu(cond_BD)), 2, axis=-1)
+    return nn.dense(params["linear"], x_BTD * scale[:, None] + shift[:, None])
+
+
+# ----------------------------------------------------------------------------------------------- network
+
+def check_config(cfg) -> None:
+    """Raise ValueError for network hyper-parameters that cannot work together."""
+    if cfg.decoder not in DECODERS:
+        raise ValueError(f"PolicyConfig.decoder={cfg.decoder!r} is unknown; expected one of {DECODERS}")
+    if cfg.obs_pos not in OBS_POS:
+        raise ValueError(f"PolicyConfig.obs_pos={cfg.obs_pos!r} is unknown; expected one of {OBS_POS}")
+    if cfg.d_model % cfg.heads or cfg.d_model % 2:
+        raise ValueError(f"PolicyConfig.d_model={cfg.d_model} must be even and divisible by heads={cfg.heads}")
+    if cfg.enc_layers != cfg.dec_layers:
+        raise ValueError(f"PolicyConfig: decoder block i conditions on encoder layer i, so dec_layers "
+                         f"({cfg.dec_layers}) must equal enc_layers ({cfg.enc_layers})")
+    if cfg.enc_layers < 1:
+        raise ValueError(f"PolicyConfig.enc_layers must be >= 1, got {cfg.enc_layers}")
+    if cfg.time_dim < 4 or cfg.time_dim % 2:
+        raise ValueError(f"PolicyConfig.time_dim must be even and >= 4, got {cfg.time_dim}")
+
+
+def init(key, cfg, n_obs_tokens: int):
+    """Noise-network params for `n_obs_tokens` observation tokens of width cfg.d_model."""
+    check_config(cfg)
+    d, a = cfg.d_model, cfg.action_dim
+    k_pos, k_enc_pos, k_time, k_ac, k_enc, k_dec, k_out = jax.random.split(key, 7)
+    kt1, kt2 = jax.random.split(k_time)
+    ka1, ka2 = jax.random.split(k_ac)
+    # dec_pos is xavier_uniform_ on a [chunk, 1, d] tensor in the reference: torch's fans are (d, chunk * d).
+    lim = math.sqrt(6.0 / (d + cfg.chunk * d))
+    params = {
+        "dec_pos": jax.random.uniform(k_pos, (cfg.chunk, d), jnp.float32, -lim, lim),
+        "time_net": {"fc1": nn.dense_init(kt1, cfg.time_dim, d, init="torch"),
+                     "fc2": nn.dense_init(kt2, d, d, init="torch")},
+        "ac_proj": {"fc1": nn.dense_init(ka1, a, a, init="torch"), "fc2": nn.dense_init(ka2, a, d, init="torch")},
+        "encoder": [post_norm_block_init(k, d, cfg.ffn_dim) for k in jax.random.split(k_enc, cfg.enc_layers)],
+        "decoder": [block_init(k, cfg.decoder, d, cfg.ffn_dim) for k in jax.random.split(k_dec, cfg.dec_layers)],
+        "eps_out": final_layer_init(k_out, d, a, zero=cfg.decoder != "adaln_nonzero"),
+    }
+    if cfg.obs_pos == "learned":  # paper Sec. 3.2: learned positional encodings added to the input tokens
+        params["enc_pos"] = nn.learned_positions_init(k_enc_pos, n_obs_tokens, d)["pos"]
+    return params
+
+
+def encode(params, tokens_BND, cfg, *, key=None, train: bool = False):
+    """Observation tokens [B, N, d] -> list of every encoder layer's output, each [B, N, d]."""
+    n = tokens_BND.shape[1]
+    x, qk_pos = tokens_BND, None
+    if "enc_pos" in params:
+        x = nn.learned_positions({"pos": params["enc_pos"]}, x)
+    else:  # the release: a fixed sin/cos table added to queries and keys of every layer, never to values
+        qk_pos = nn.sinusoidal_table(n, cfg.d_model).astype(x.dtype)
+    outputs = []
+    for p, k in zip(params["encoder"], split_keys(key, len(params["encoder"]))):
+        x = post_norm_block(p, x, heads=cfg.heads, rate=cfg.dropout, key=k, train=train, qk_pos=qk_pos)
+        outputs.append(x)
+    return outputs
+
+
+def decode(params, noisy_BTA, t_B, enc, cfg, *, key=None, train: bool = False):
+    """Predicted noise [B, chunk, A] for noisy actions at integer timesteps t_B, given `encode`'s output."""
+    dtype = enc[-1].dtype
+    t_emb = time_embedding(params["time_net"], t_B, cfg.time_dim, dtype)
+    h = nn.dense(params["ac_proj"]["fc1"], noisy_BTA.astype(dtype))
+    x = nn.dense(params["ac_proj"]["fc2"], nn.gelu_tanh(h)) + params["dec_pos"].astype(dtype)
+    for p, enc_i, k in zip(params["decoder"], enc, split_keys(key, len(params["decoder"]))):
+        x = block_apply(p, cfg.decoder, x, t_emb, enc_i, heads=cfg.heads, rate=cfg.dropout, key=k, train=train)
+    return final_layer(params["eps_out"], x, enc[-1].mean(axis=1) + t_emb)
