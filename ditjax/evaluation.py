@@ -1,0 +1,199 @@
+"""Load trained runs, check them against a task, evaluate them in batch and summarise the results."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ditjax import checkpoint as ckpt_lib
+
+
+class MismatchError(ValueError):
+    """A checkpoint's cameras, image size or dimensions do not match the task it is evaluated on."""
+
+
+@dataclasses.dataclass
+class LoadedRun:
+    path: Path
+    cfg: object           # PolicyConfig
+    params: dict
+    meta: dict
+    stats: dict           # {"proprio": NormStats, "actions": NormStats}
+
+
+def config_from_meta(meta: dict):
+    from ditjax.policy import PolicyConfig
+    fields = {f.name for f in dataclasses.fields(PolicyConfig)}
+    raw = {k: (tuple(v) if isinstance(v, list) else v) for k, v in meta["policy_config"].items() if k in fields}
+    return PolicyConfig(**raw)
+
+
+def load_run(path, *, use_ema: bool = True) -> LoadedRun:
+    """A run folder or checkpoint folder -> config, params (EMA if saved and asked), meta and statistics."""
+    import ditjax
+    from ditjax.data.normalize import stats_from_dict
+    meta = ckpt_lib.load_meta(path)
+    cfg = config_from_meta(meta)
+    policy = ditjax.make_policy(cfg)
+    template = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+    arrays = ckpt_lib.load_arrays(path)
+    name = "ema" if use_ema and "ema" in meta.get("trees", []) else "params"
+    params = ckpt_lib.unflatten_like(template, arrays, name, where=str(ckpt_lib.resolve(path)))
+    params = jax.tree_util.tree_map(jnp.asarray, params)
+    return LoadedRun(Path(path), cfg, params, meta, stats_from_dict(meta["stats"]))
+
+
+def check_compatible(cfg, env, where: str = "checkpoint") -> None:
+    """Raise MismatchError naming every way the policy config and the env disagree."""
+    problems = []
+    missing = [c for c in cfg.cameras if c not in env.cameras]
+    if missing:
+        problems.append(f"cameras {missing} are not rendered by task {env.name} (it has {list(env.cameras)})")
+    if tuple(cfg.image_size) != tuple(env.image_size):
+        problems.append(f"image size {tuple(cfg.image_size)} != the task's {tuple(env.image_size)}")
+    if cfg.action_dim != env.action_dim:
+        problems.append(f"action dimension {cfg.action_dim} != the task's {env.action_dim}")
+    if cfg.proprio_dim != env.proprio_dim:
+        problems.append(f"proprio dimension {cfg.proprio_dim} != the task's {env.proprio_dim}")
+    if problems:
+        raise MismatchError(f"{where} does not fit task {env.name}: " + "; ".join(problems))
+
+
+def check_same_config(runs: list[LoadedRun]) -> None:
+    first = runs[0]
+    for r in runs[1:]:
+        if r.cfg != first.cfg:
+            diff = [f.name for f in dataclasses.fields(first.cfg) if getattr(first.cfg, f.name) != getattr(r.cfg, f.name)]
+            raise MismatchError(f"{r.path} and {first.path} have different policy configs ({diff}); evaluate them "
+                                f"in separate calls")
+
+
+def stack_params(runs: list[LoadedRun]):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[r.params for r in runs])
+
+
+def stack_stats(runs: list[LoadedRun]):
+    return jax.tree_util.tree_map(lambda *xs: jnp.stack([jnp.asarray(x) for x in xs]), *[r.stats for r in runs])
+
+
+def wilson_interval(successes: float, n: int, z: float = 1.959964) -> tuple[float, float]:
+    """95% Wilson score interval for a binomial proportion (partial credit counts fractionally)."""
+    if n == 0:
+        return (0.0, 1.0)
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return (max(0.0, centre - half), min(1.0, centre + half))
+
+
+def summarize(success_SB: np.ndarray, names: list[str]) -> dict:
+    """Per-seed success with Wilson intervals, and mean +- standard error across seeds."""
+    per_seed = []
+    for name, s in zip(names, success_SB):
+        lo, hi = wilson_interval(float(s.sum()), s.size)
+        per_seed.append({"run": name, "success": float(s.mean()), "episodes": int(s.size), "wilson95": [lo, hi]})
+    means = np.array([r["success"] for r in per_seed])
+    sem = float(means.std(ddof=1) / math.sqrt(len(means))) if len(means) > 1 else float("nan")
+    return {"per_seed": per_seed, "mean": float(means.mean()), "sem": sem}
+
+
+def format_table(task: str, summary: dict) -> str:
+    lines = [f"| task | run | success | 95% Wilson | episodes |", "| --- | --- | --- | --- | --- |"]
+    for r in summary["per_seed"]:
+        lo, hi = r["wilson95"]
+        lines.append(f"| {task} | {r['run']} | {100 * r['success']:.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}] "
+                     f"| {r['episodes']} |")
+    sem = summary["sem"]
+    sem_txt = f" +- {100 * sem:.1f}" if math.isfinite(sem) else ""
+    lines.append(f"| {task} | mean over {len(summary['per_seed'])} seed(s) | {100 * summary['mean']:.1f}%{sem_txt} "
+                 f"| | |")
+    return "\n".join(lines)
+
+
+def write_video(path, frames: dict, text: str = "", fps: float = 50.0) -> Path:
+    """Cameras side by side with the instruction printed on them, as MP4 (OpenCV), written atomically."""
+    import cv2
+    cams = list(frames)
+    t = frames[cams[0]].shape[0]
+    h = max(frames[c].shape[1] for c in cams)
+    scale = max(1, 240 // h)
+    path = Path(path)
+    tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
+    writer = None
+    for i in range(t):
+        tiles = []
+        for c in cams:
+            img = cv2.resize(np.asarray(frames[c][i]), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+            img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+            cv2.putText(img, c, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+            tiles.append(img)
+        row = np.concatenate(tiles, axis=1)
+        if text:
+            band = np.zeros((22, row.shape[1], 3), np.uint8)
+            cv2.putText(band, text, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+            row = np.concatenate([row, band], axis=0)
+        if writer is None:
+            writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (row.shape[1], row.shape[0]))
+        writer.write(row)
+    if writer is not None:
+        writer.release()
+    os.replace(tmp, path)
+    return path
+
+
+def write_rollout_mcap(path, env, task, images, proprio_TP, action_TA, length, success, instruction) -> None:
+    """One evaluated episode as an MCAP episode (the dataset format), viewable in Foxglove."""
+    from ditjax.data.episode import Episode, write_episode
+    length = max(int(length), 1)
+    write_episode(path, Episode(images={c: np.asarray(v[:length]) for c, v in images.items()},
+                                proprio=np.asarray(proprio_TP[:length], np.float32),
+                                actions=np.asarray(action_TA[:length], np.float32), task=task,
+                                instruction=instruction, fps=float(env.fps), robot=env.robot, success=success,
+                                extra={"source": "ditjax evaluate.py rollout"}))
+
+
+def goal_table_for(cfg, env, text_encoder: str | None):
+    """Instruction embeddings of the env's instructions (None for policies without a goal input)."""
+    if not cfg.goal_dim:
+        return None
+    from ditjax.text import load_text_encoder
+    table = load_text_encoder(text_encoder or "hashed").encode(list(env.instructions))
+    if table.shape[1] != cfg.goal_dim:
+        raise MismatchError(f"text encoder gives {table.shape[1]}-D embeddings, the policy expects {cfg.goal_dim}")
+    return jnp.asarray(table)
+
+
+def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_table=None, **rollout_kw):
+    """`(params, step) -> {"success": ..., "progress": ...}` for train.py's periodic evaluation (same rollout)."""
+    import envs
+    from ditjax.data.normalize import stats_from_dict
+    from ditjax.rollout import rollout
+    cfg = policy.cfg
+    env = envs.make(task, cameras=cfg.cameras, image_size=cfg.image_size)
+    check_compatible(cfg, env)
+    stats = stats_from_dict(meta["stats"])
+    if cfg.goal_dim and goal_table is None:
+        goal_table = goal_table_for(cfg, env, meta.get("text_encoder"))
+    fn = jax.jit(lambda p, k: rollout(policy, p, env, k, stats=stats, goal_table=goal_table, **rollout_kw))
+
+    def evaluate(params, step):
+        keys = jax.random.split(jax.random.PRNGKey(10_000 + step), episodes)
+        out = jax.device_get(fn(params, keys))
+        return {"success": float(np.mean(out["success"])), "progress": float(np.mean(out["progress"]))}
+
+    return evaluate
+
+
+def save_json(path, obj) -> None:
+    path = Path(path)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(json.dumps(obj, indent=1))
+    os.replace(tmp, path)

@@ -1,0 +1,178 @@
+"""Closed-loop evaluation: render, tokenize, denoise, ensemble and step physics as one `lax.scan`.
+
+`rollout` runs a batch of worlds (one key each) for `steps` control steps. The policy is queried every
+`query_every` steps on the whole batch at once; between queries the executed action comes from either
+the newest chunk (`ensemble="none"`, chunked execution) or ACT's temporal ensembling (`ensemble="exp"`).
+
+Temporal ensembling (Zhao et al. 2023, ACT sec. 3.3): the action for time tau averages every chunk that
+covers tau, weighted exp(-m * i) with i = 0 for the oldest chunk. Chunks are issued every q steps, so a
+chunk issued at time s has weight proportional to exp(-m * s / q) whatever the oldest one is (the common
+factor cancels in the normalisation). The weighted sums can therefore be accumulated per future offset in
+an [H, A] buffer: each new chunk is added with weight 1, and every elapsed step shifts the buffer by one and
+multiplies it by exp(m / q) (weights relative to now, bounded by exp(m * H / q)). This is O(H * A) state
+per world instead of ACT's O(H^2 * A) table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from ditjax.data.normalize import normalize, unnormalize
+
+ENSEMBLES = ("exp", "none")
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class Ensemble:
+    """Running temporal-ensembling buffer of one world: sums over chunks for offsets 0..H-1."""
+    acc_HA: jax.Array      # weighted sum of predicted actions for time now + j
+    weight_H: jax.Array    # sum of weights for time now + j
+
+
+def ensemble_init(chunk: int, action_dim: int) -> Ensemble:
+    return Ensemble(acc_HA=jnp.zeros((chunk, action_dim), jnp.float32), weight_H=jnp.zeros((chunk,), jnp.float32))
+
+
+def ensemble_add(ens: Ensemble, chunk_HA) -> Ensemble:
+    """Add a chunk predicted now (its entry j is the action for now + j) with relative weight 1."""
+    return Ensemble(ens.acc_HA + chunk_HA.astype(jnp.float32), ens.weight_H + 1.0)
+
+
+def ensemble_action(ens: Ensemble):
+    """The ensembled action for now (requires at least one chunk covering now)."""
+    return ens.acc_HA[0] / jnp.maximum(ens.weight_H[0], 1e-12)
+
+
+def ensemble_advance(ens: Ensemble, m: float) -> Ensemble:
+    """Move one step forward: drop offset 0, shift, and raise older chunks' relative weight by exp(m).
+
+    Pass m / query_every when chunks arrive every query_every steps (see the module docstring).
+    """
+    grow = math.exp(m)
+    acc = jnp.concatenate([ens.acc_HA[1:], jnp.zeros_like(ens.acc_HA[:1])]) * grow
+    w = jnp.concatenate([ens.weight_H[1:], jnp.zeros_like(ens.weight_H[:1])]) * grow
+    return Ensemble(acc, w)
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class Carry:
+    env_state: Any
+    ens: Ensemble          # batched over worlds
+    chunk_BHA: jax.Array   # newest un-normalised chunk (for chunked execution)
+    since_query: jax.Array # int32[]: steps since the newest chunk was predicted
+    done_B: jax.Array
+    success_B: jax.Array
+    progress_B: jax.Array
+    length_B: jax.Array
+    diverged_B: jax.Array
+    key: jax.Array
+
+
+def _where_tree(mask_B, new, old):
+    def pick(n, o):
+        m = mask_B.reshape(mask_B.shape + (1,) * (n.ndim - mask_B.ndim))
+        return jnp.where(m, n, o)
+    return jax.tree_util.tree_map(pick, new, old)
+
+
+def rollout(policy, params, env, keys, *, steps: int | None = None, query_every: int = 1, ensemble: str = "exp",
+            ensemble_m: float = 0.01, stats: dict | None = None, goal_table=None, frames: int = 0,
+            sample_steps: int | None = None):
+    """Run `len(keys)` episodes of `env` under `policy`; returns a dict of per-episode results.
+
+    stats: {"proprio": NormStats, "actions": NormStats} from the checkpoint (None: identity).
+    goal_table: f32[n_instructions, G] instruction embeddings, indexed by `state.info["instruction"]`.
+    frames: record the first `frames` worlds, returned as "frames": {"images": {cam: u8[T, F, H, W, 3]},
+        "proprio": f32[T, F, P], "action": f32[T, F, A]} (observation before, and action executed at, each step).
+    Results: success f32[B] (kept from the step an episode ends), progress f32[B] (max over the episode),
+    length int32[B], diverged bool[B], and "frames" if asked.
+    """
+    if ensemble not in ENSEMBLES:
+        raise ValueError(f"ensemble={ensemble!r}: expected one of {ENSEMBLES}")
+    if query_every < 1:
+        raise ValueError(f"query_every={query_every}: must be >= 1")
+    cfg = policy.cfg
+    if query_every > cfg.chunk:
+        raise ValueError(f"query_every={query_every} exceeds the policy's chunk of {cfg.chunk} actions")
+    steps = env.horizon if steps is None else steps
+    n = keys.shape[0]
+    k_reset, k_pol = jax.vmap(lambda k: jax.random.split(k, 2))(keys).transpose(1, 0, 2)
+    state0 = jax.vmap(env.reset)(k_reset)
+
+    def observe(state):
+        obs = {"images": {c: state.obs["images"][c] for c in cfg.cameras}, "proprio": state.obs["proprio"]}
+        if stats is not None:
+            obs["proprio"] = normalize(stats["proprio"], obs["proprio"])
+        if cfg.goal_dim:
+            if goal_table is None:
+                raise ValueError("this policy is language-conditioned (goal_dim set): pass goal_table")
+            obs["goal"] = jnp.asarray(goal_table)[state.info["instruction"]]
+        return obs
+
+    def query(carry: Carry, t):
+        key = jax.random.fold_in(carry.key, t)
+        chunk = policy.sample(params, observe(carry.env_state), key, steps=sample_steps)
+        if stats is not None:
+            chunk = unnormalize(stats["actions"], chunk)
+        ens = jax.vmap(ensemble_add)(carry.ens, chunk) if ensemble == "exp" else carry.ens
+        return dataclasses.replace(carry, ens=ens, chunk_BHA=chunk.astype(jnp.float32),
+                                   since_query=jnp.zeros((), jnp.int32))
+
+    def body(carry: Carry, t):
+        carry = jax.lax.cond(t % query_every == 0, query, lambda c, _: c, carry, t)
+        if ensemble == "exp":
+            action = jax.vmap(ensemble_action)(carry.ens)
+        else:
+            action = carry.chunk_BHA[:, carry.since_query]
+        new_state = jax.vmap(env.step)(carry.env_state, action)
+        live = ~carry.done_B
+        env_state = _where_tree(live, new_state, carry.env_state)
+        success = jnp.where(live, new_state.success, carry.success_B)
+        progress = jnp.where(live, jnp.maximum(carry.progress_B, new_state.metrics["progress"]), carry.progress_B)
+        diverged = carry.diverged_B | (live & new_state.info["diverged"])
+        length = carry.length_B + live.astype(jnp.int32)
+        done = carry.done_B | new_state.done
+        ens = jax.vmap(lambda e: ensemble_advance(e, ensemble_m / query_every))(carry.ens) if ensemble == "exp" else carry.ens
+        out = {}
+        if frames:
+            out = {"images": {c: carry.env_state.obs["images"][c][:frames] for c in env.cameras},
+                   "proprio": carry.env_state.obs["proprio"][:frames], "action": action[:frames]}
+        carry = Carry(env_state, ens, carry.chunk_BHA, carry.since_query + 1, done, success, progress, length,
+                      diverged, carry.key)
+        return carry, out
+
+    carry0 = Carry(
+        env_state=state0,
+        ens=jax.vmap(lambda _: ensemble_init(cfg.chunk, cfg.action_dim))(jnp.arange(n)),
+        chunk_BHA=jnp.zeros((n, cfg.chunk, cfg.action_dim), jnp.float32),
+        since_query=jnp.zeros((), jnp.int32),
+        done_B=jnp.zeros((n,), bool), success_B=state0.success.astype(jnp.float32),
+        progress_B=state0.metrics["progress"].astype(jnp.float32), length_B=jnp.zeros((n,), jnp.int32),
+        diverged_B=state0.info["diverged"], key=k_pol[0])
+    carry, recorded = jax.lax.scan(body, carry0, jnp.arange(steps))
+    result = {"success": carry.success_B, "progress": carry.progress_B, "length": carry.length_B,
+              "diverged": carry.diverged_B}
+    if frames:
+        result["frames"] = recorded
+    return result
+
+
+def rollout_seeds(policy, params_stack, env, keys, *, stats_stack=None, **kwargs):
+    """`rollout` vmapped over a stack of parameter sets (several training seeds of one config).
+
+    params_stack: params with a leading seed axis S; stats_stack: statistics with the same leading axis (or
+    None); keys: [B, 2] (the same episodes for every seed) or [S, B, 2]. Every result gains a leading S axis,
+    and one compilation serves all seeds.
+    """
+    n_seeds = jax.tree_util.tree_leaves(params_stack)[0].shape[0]
+    keys_SB = keys if keys.ndim == 3 else jnp.broadcast_to(keys, (n_seeds,) + keys.shape)
+    if stats_stack is None:
+        return jax.vmap(lambda p, k: rollout(policy, p, env, k, **kwargs))(params_stack, keys_SB)
+    return jax.vmap(lambda p, s, k: rollout(policy, p, env, k, stats=s, **kwargs))(params_stack, stats_stack, keys_SB)

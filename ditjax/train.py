@@ -1,0 +1,307 @@
+"""Training: one jitted, donated `train_step(state, batch) -> (state, metrics)` and a Python loop around it.
+
+The loop owns data, logging, checkpoints and signals; the step owns the maths. Data parallelism: the batch
+is sharded over a 1-D mesh of every device (`data` axis), parameters and optimiser state are replicated, and
+XLA inserts the gradient all-reduce. Every random stream is `fold_in(key, step)` and the sampler is a pure
+function of (seed, step), so a resumed run replays exactly the batches and noise an uninterrupted one sees.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import signal
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+
+from ditjax import checkpoint as ckpt_lib
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Optimiser and loop settings; defaults are the reference's (dit-policy bc_cos_sched.yaml)."""
+    steps: int = 100_000
+    batch_size: int = 150
+    lr: float = 3e-4
+    warmup_steps: int = 2000
+    b1: float = 0.95
+    b2: float = 0.999
+    eps: float = 1e-8
+    weight_decay: float = 1e-6
+    grad_clip: float = 1.0          # global-norm clip; 0 disables
+    ema: float = 0.0                # EMA decay of params; 0 disables
+    augment: bool = True            # random shift/crop on device ("medium" transform)
+    seed: int = 0
+    save_every: int = 1000
+    log_every: int = 25
+    eval_every: int = 0             # 0 disables periodic evaluation
+    eval_episodes: int = 16
+    keep_checkpoints: int = 2
+
+
+@jax.tree_util.register_dataclass
+@dataclasses.dataclass
+class TrainState:
+    step: jax.Array                 # int32[]: number of applied updates
+    params: Any
+    opt_state: Any
+    ema: Any                        # EMA params, or None
+
+
+class NonFiniteLossError(FloatingPointError):
+    """The loss or gradients became NaN/Inf; the last good state was saved."""
+
+
+def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    """AdamW with linear warm-up then cosine decay to 0 (diffusers' get_cosine_schedule_with_warmup)."""
+    warmup = min(cfg.warmup_steps, max(cfg.steps - 1, 0))
+    schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(warmup, 1), max(cfg.steps, warmup + 1), 0.0)
+    chain = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
+    chain.append(optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay))
+    return optax.chain(*chain)
+
+
+def init_state(policy, cfg: TrainConfig, key) -> TrainState:
+    params = policy.init(key)
+    opt_state = make_optimizer(cfg).init(params)
+    ema = jax.tree_util.tree_map(jnp.copy, params) if cfg.ema > 0 else None
+    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt_state, ema=ema)
+
+
+def make_train_step(policy, cfg: TrainConfig, key) -> Callable:
+    """Build `train_step(state, batch) -> (state, metrics)`; jit it with donation (see `jit_train_step`).
+
+    A step whose loss or gradient norm is not finite leaves the state untouched and reports `finite=False`,
+    so the loop can save the last good state and stop.
+    """
+    optimizer = make_optimizer(cfg)
+    if cfg.augment:
+        from ditjax.data.augment import augment
+
+    def step_fn(state: TrainState, batch):
+        step_key = jax.random.fold_in(key, state.step)
+        k_aug, k_loss = jax.random.split(step_key)
+        if cfg.augment:
+            cams = sorted(batch["images"])
+            aug_keys = jax.random.split(k_aug, len(cams))
+            batch = dict(batch, images={c: augment(k, batch["images"][c]) for c, k in zip(cams, aug_keys)})
+
+        def loss_fn(params):
+            return policy.loss(params, batch, k_loss, train=True)
+
+        (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
+        grad_norm = optax.global_norm(grads)
+        finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
+        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+        params = optax.apply_updates(state.params, updates)
+        ema = state.ema
+        if ema is not None:
+            ema = jax.tree_util.tree_map(lambda e, p: cfg.ema * e + (1 - cfg.ema) * p, ema, params)
+        new = TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema=ema)
+        new = jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, state)
+        metrics = dict(metrics, loss=loss, grad_norm=grad_norm, finite=finite)
+        return new, metrics
+
+    return step_fn
+
+
+def jit_train_step(step_fn, mesh: Mesh | None = None):
+    """jit with the state donated; with a mesh, state replicated and the batch sharded on its leading axis."""
+    if mesh is None:
+        return jax.jit(step_fn, donate_argnums=0)
+    repl = NamedSharding(mesh, P())
+    return jax.jit(step_fn, donate_argnums=0, out_shardings=(repl, repl))
+
+
+def make_mesh(devices=None) -> Mesh:
+    devices = jax.devices() if devices is None else devices
+    return Mesh(np.asarray(devices), ("data",))
+
+
+def maybe_initialize_distributed() -> None:
+    """Multi-host: `jax.distributed.initialize()` when a coordinator (or SLURM/OpenMPI job) is configured."""
+    if any(v in os.environ for v in ("JAX_COORDINATOR_ADDRESS", "COORDINATOR_ADDRESS")) or \
+            int(os.environ.get("SLURM_NTASKS", "1")) > 1 or int(os.environ.get("OMPI_COMM_WORLD_SIZE", "1")) > 1:
+        jax.distributed.initialize()
+
+
+def shard_batch(batch, mesh: Mesh):
+    """Host batch (this process's rows) -> global arrays sharded along the `data` axis."""
+    sharding = NamedSharding(mesh, P("data"))
+    return jax.tree_util.tree_map(lambda x: jax.make_array_from_process_local_data(sharding, np.asarray(x)), batch)
+
+
+def replicate(tree, mesh: Mesh):
+    return jax.device_put(tree, NamedSharding(mesh, P()))
+
+
+# --------------------------------------------------------------------------------------------- checkpoints
+
+def state_templates(state: TrainState) -> dict:
+    return {"params": state.params, "opt_state": state.opt_state, "ema": state.ema}
+
+
+def save_state(run_dir, state: TrainState, meta: dict, keep: int = 2) -> Path:
+    state = jax.device_get(state)
+    return ckpt_lib.save(run_dir, int(state.step), state_templates(state), meta, keep=keep)
+
+
+def restore_state(run_dir, template: TrainState) -> tuple[TrainState, dict]:
+    trees, meta = ckpt_lib.load(run_dir, state_templates(template))
+    state = TrainState(step=jnp.asarray(meta["step"], jnp.int32), params=trees["params"],
+                       opt_state=trees["opt_state"], ema=trees.get("ema"))
+    return state, meta
+
+
+# --------------------------------------------------------------------------------------------- the loop
+
+class _StopFlag:
+    """SIGTERM/SIGINT set a flag; the loop saves and exits cleanly at the next step boundary."""
+
+    def __init__(self):
+        self.signum = None
+        self._old = {}
+
+    def __enter__(self):
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            try:
+                self._old[sig] = signal.signal(sig, self._handle)
+            except ValueError:  # not in the main thread
+                pass
+        return self
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:  # a second signal: stop now
+            raise KeyboardInterrupt
+        self.signum = signum
+
+    def __exit__(self, *exc):
+        for sig, old in self._old.items():
+            signal.signal(sig, old)
+
+
+def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool = False,
+        evaluate: Callable | None = None, progress: bool = True, max_steps_this_run: int | None = None,
+        batch_transform: Callable | None = None) -> TrainState:
+    """Train `policy` on `dataset` for `cfg.steps` steps, checkpointing into `run_dir`.
+
+    meta: JSON-serialisable run description stored in every checkpoint (policy/train config, stats...).
+    evaluate: optional `(params, step) -> dict` called every `cfg.eval_every` steps.
+    max_steps_this_run: stop (after saving) once this many steps ran in this call; used to test resume.
+    batch_transform: optional host-side hook applied to each numpy batch before it is sharded.
+    Raises NonFiniteLossError (after saving the last good state) when the loss becomes NaN/Inf.
+    """
+    from ditjax.data.dataset import iterate
+    from ditjax.metrics_log import MetricsLog
+
+    run_dir = Path(run_dir)
+    mesh = make_mesh()
+    n_dev = mesh.devices.size
+    if cfg.batch_size % n_dev:
+        raise ValueError(f"batch_size {cfg.batch_size} is not divisible by the {n_dev} devices; "
+                         f"pick a multiple of {n_dev}")
+    k_init, k_train = jax.random.split(jax.random.PRNGKey(cfg.seed))
+    state = init_state(policy, cfg, k_init)
+    if resume:
+        try:
+            state, _ = restore_state(run_dir, state)
+            print(f"resumed from {ckpt_lib.resolve(run_dir)} at step {int(state.step)}")
+        except ckpt_lib.CheckpointError as err:
+            if any(run_dir.glob("ckpt_*")):
+                raise
+            print(f"--resume: nothing to resume in {run_dir} ({err}); starting fresh")
+    start = int(state.step)
+    if start >= cfg.steps:
+        print(f"{run_dir}: already trained for {start} >= {cfg.steps} steps")
+        return state
+    state = replicate(state, mesh)
+    train_step = jit_train_step(make_train_step(policy, cfg, k_train), mesh)
+    log = MetricsLog(run_dir, start_step=start)
+
+    def save():
+        return save_state(run_dir, state, meta, keep=cfg.keep_checkpoints)
+
+    def finish_step(step, metrics):
+        """Read a step's metrics (one step late, so the device stays busy); log; stop on NaN."""
+        host = {k: v for k, v in jax.device_get(metrics).items() if np.ndim(v) == 0}
+        if not bool(host["finite"]):
+            save()
+            raise NonFiniteLossError(
+                f"loss is {float(host['loss'])} (gradient norm {float(host['grad_norm'])}) at step {step}: "
+                f"the update was skipped and the last good state was saved to {run_dir}. "
+                f"Lower the learning rate, enable gradient clipping or check the data.")
+        return host
+
+    bar = _progress(start, cfg.steps, progress)
+    batches = iterate(dataset, cfg.batch_size, cfg.seed, start, prefetch=2)  # this process's rows
+    pending, t_last, ran = None, time.perf_counter(), 0
+    with _StopFlag() as stop:
+        try:
+            for step in range(start, cfg.steps):
+                batch = next(batches)
+                if batch_transform is not None:
+                    batch = batch_transform(batch)
+                state, metrics = train_step(state, shard_batch(batch, mesh))
+                if pending is not None:
+                    host = finish_step(*pending)
+                    if (pending[0] + 1) % cfg.log_every == 0:
+                        now = time.perf_counter()
+                        rate = cfg.log_every / max(now - t_last, 1e-9)
+                        t_last = now
+                        log.write(dict(host, step=pending[0] + 1, steps_per_s=rate, lr=_lr(cfg, pending[0])))
+                        bar.set_postfix(loss=f"{float(host['loss']):.4f}", sps=f"{rate:.2f}")
+                pending = (step, metrics)
+                bar.update(1)
+                ran += 1
+                done = step + 1
+                if cfg.save_every and done % cfg.save_every == 0:
+                    finish_step(*pending)
+                    save()
+                if evaluate is not None and cfg.eval_every and done % cfg.eval_every == 0:
+                    params = state.ema if state.ema is not None else state.params
+                    log.write(dict({f"eval/{k}": v for k, v in evaluate(params, done).items()}, step=done))
+                if stop.signum is not None:
+                    print(f"\nsignal {stop.signum}: saving at step {done} and stopping")
+                    break
+                if max_steps_this_run is not None and ran >= max_steps_this_run:
+                    break
+            if pending is not None:
+                host = finish_step(*pending)
+                log.write(dict(host, step=pending[0] + 1, lr=_lr(cfg, pending[0])))
+        finally:
+            bar.close()
+            batches.close()
+        path = save()
+    log.plot()
+    print(f"checkpoint: {path}")
+    return state
+
+
+def _lr(cfg: TrainConfig, step: int) -> float:
+    warmup = max(min(cfg.warmup_steps, max(cfg.steps - 1, 0)), 1)
+    if step < warmup:
+        return cfg.lr * step / warmup
+    frac = (step - warmup) / max(cfg.steps - warmup, 1)
+    return 0.5 * cfg.lr * (1 + math.cos(math.pi * min(frac, 1.0)))
+
+
+class _NoBar:
+    def update(self, n): pass
+    def set_postfix(self, **kw): pass
+    def close(self): pass
+
+
+def _progress(start, total, enabled):
+    if not enabled:
+        return _NoBar()
+    from tqdm import tqdm
+    return tqdm(total=total, initial=start, desc="train", unit="step", dynamic_ncols=True)

@@ -1,0 +1,119 @@
+"""Evaluate trained runs in closed loop on MJX: every episode and every training seed in one compiled program.
+
+    python evaluate.py --checkpoint runs/a runs/b runs/c --task aloha_transfer_cube --episodes 1000 --seed 0
+
+Prints a success table (per run with a 95% Wilson interval over episodes, and mean +- standard error across
+runs), writes `report.json`, MP4 videos of a few episodes and, with --mcap, the rollouts as MCAP episodes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--checkpoint", nargs="+", required=True, type=Path, help="run or checkpoint folders (one config)")
+    p.add_argument("--task", default=None, help="task name (default: the task the first run was trained on)")
+    p.add_argument("--episodes", type=int, default=100, help="episodes per run")
+    p.add_argument("--seed", type=int, default=0, help="environment seed (episodes are shared across runs)")
+    p.add_argument("--worlds", type=int, default=None,
+                   help="worlds simulated per compiled call (default: all episodes at once); lower it on CPU")
+    p.add_argument("--steps", type=int, default=None, help="control steps per episode (default: task horizon)")
+    p.add_argument("--query-every", type=int, default=1, help="query the policy every N control steps")
+    p.add_argument("--ensemble", choices=("exp", "none"), default="exp",
+                   help="'exp': ACT temporal ensembling; 'none': execute the newest chunk")
+    p.add_argument("--ensemble-m", type=float, default=0.01, help="temporal ensembling weight exp(-m * i)")
+    p.add_argument("--ddim-steps", type=int, default=None, help="denoising steps (default: the config's)")
+    p.add_argument("--no-ema", action="store_true", help="use raw params even where an EMA was saved")
+    p.add_argument("--videos", type=int, default=2, help="episodes to save as MP4 (0: none)")
+    p.add_argument("--mcap", action="store_true", help="also write the video episodes as MCAP files")
+    p.add_argument("--text-encoder", default=None, help="override the runs' instruction encoder")
+    p.add_argument("--out", type=Path, default=None, help="report folder (default: FIRST_RUN/eval_<task>)")
+    return p.parse_args(argv)
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    import jax
+    import numpy as np
+    from tqdm import tqdm
+
+    import envs
+    from ditjax import evaluation as ev
+    from ditjax.policy import make_policy
+    from ditjax.rollout import rollout_seeds
+
+    runs = [ev.load_run(p, use_ema=not args.no_ema) for p in args.checkpoint]
+    ev.check_same_config(runs)
+    cfg = runs[0].cfg
+    task = args.task or runs[0].meta.get("task")
+    if task is None:
+        raise SystemExit("--task is required: the checkpoint does not record the task it was trained on")
+    env = envs.make(task, cameras=cfg.cameras, image_size=cfg.image_size)
+    for r in runs:
+        ev.check_compatible(r.cfg, env, where=str(r.path))
+    policy = make_policy(cfg)
+    goal_table = ev.goal_table_for(cfg, env, args.text_encoder or runs[0].meta.get("text_encoder"))
+    params, stats = ev.stack_params(runs), ev.stack_stats(runs)
+    names = [str(r.path) for r in runs]
+    worlds = min(args.worlds or args.episodes, args.episodes)
+    n_video = min(args.videos, worlds)
+
+    run_fn = jax.jit(lambda p, s, k: rollout_seeds(
+        policy, p, env, k, stats_stack=s, steps=args.steps, query_every=args.query_every, ensemble=args.ensemble,
+        ensemble_m=args.ensemble_m, goal_table=goal_table, frames=n_video, sample_steps=args.ddim_steps))
+    keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
+    chunks = [keys[i:i + worlds] for i in range(0, args.episodes, worlds)]
+    if len(chunks[-1]) < worlds:  # pad the last call to the compiled batch size, drop the extra results
+        pad = worlds - len(chunks[-1])
+        chunks[-1] = jax.numpy.concatenate([chunks[-1], keys[:pad]])
+    results, first_frames = [], None
+    t0 = time.perf_counter()
+    bar = tqdm(total=args.episodes, desc=f"eval {task} x {len(runs)} run(s)", unit="ep")
+    for i, k in enumerate(chunks):
+        out = jax.device_get(run_fn(params, stats, k))
+        if i == 0 and n_video:
+            first_frames = out.pop("frames")
+        out.pop("frames", None)
+        results.append(out)
+        bar.update(min(worlds, args.episodes - i * worlds))
+    bar.close()
+    wall = time.perf_counter() - t0
+    res = {k: np.concatenate([r[k] for r in results], axis=1)[:, :args.episodes] for k in results[0]}
+
+    summary = ev.summarize(res["success"], names)
+    steps = args.steps or env.horizon
+    report = {"task": task, "episodes": args.episodes, "seed": args.seed, "runs": names,
+              "query_every": args.query_every, "ensemble": args.ensemble, "ensemble_m": args.ensemble_m,
+              "steps": steps, "wall_s": wall, "env_steps_per_s": len(runs) * args.episodes * steps / wall,
+              "summary": summary, "progress_mean": res["progress"].mean(axis=1).tolist(),
+              "diverged": res["diverged"].sum(axis=1).tolist(), "length_mean": res["length"].mean(axis=1).tolist(),
+              "device": str(jax.devices()[0].device_kind)}
+    out_dir = args.out or Path(names[0]) / f"eval_{task}"
+    out_dir.mkdir(parents=True, exist_ok=True)
+    ev.save_json(out_dir / "report.json", report)
+    print(ev.format_table(task, summary))
+    print(f"{report['env_steps_per_s']:.0f} env steps/s (including compilation) on {report['device']}; "
+          f"diverged episodes per run: {report['diverged']}")
+    if first_frames is not None:
+        instruction = env.instructions[0] if len(env.instructions) == 1 else ""
+        for s in range(len(runs)):
+            for e in range(n_video):
+                images = {c: first_frames["images"][c][s, :, e] for c in first_frames["images"]}
+                path = ev.write_video(out_dir / f"run{s}_episode{e}.mp4", images, instruction, fps=env.fps)
+                print(f"video: {path}")
+                if args.mcap:
+                    length = int(res["length"][s, e])
+                    ev.write_rollout_mcap(out_dir / f"run{s}_episode{e}.mcap", env, task, images,
+                                          first_frames["proprio"][s, :, e], first_frames["action"][s, :, e],
+                                          length, float(res["success"][s, e]), instruction)
+    print(f"report: {out_dir / 'report.json'}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,205 @@
+"""Training loop: exact resume, NaN guard, signals, checkpoints, sharded == single-device, CLI outputs."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ditjax
+from ditjax import checkpoint as ckpt_lib
+from ditjax import train as train_lib
+from ditjax.data import Episode, load_dataset, write_episode
+
+ROOT = Path(__file__).resolve().parents[1]
+CAMS = ("cam_a", "cam_b")
+IMAGE = (32, 32)
+CHUNK = 4
+
+
+def make_episodes(folder: Path, n=3, steps=16, seed=0):
+    rng = np.random.default_rng(seed)
+    for e in range(n):
+        t = np.linspace(0, 1, steps, dtype=np.float32)[:, None]
+        proprio = np.concatenate([np.sin(3 * t + e), np.cos(2 * t), t, t ** 2], axis=1).astype(np.float32)
+        actions = np.concatenate([np.sin(3 * t + e + 0.1), np.cos(2 * t + 0.1), t], axis=1).astype(np.float32)
+        images = {c: rng.integers(0, 255, (steps, *IMAGE, 3), dtype=np.uint8) for c in CAMS}
+        write_episode(folder / f"episode_{e:06d}.mcap",
+                      Episode(images=images, proprio=proprio, actions=actions, task="toy", instruction="do it",
+                              fps=50.0, robot="toy", success=1.0), image_codec="png")
+
+
+@pytest.fixture(scope="module")
+def data_dir(tmp_path_factory):
+    d = tmp_path_factory.mktemp("demos")
+    make_episodes(d)
+    return d
+
+
+@pytest.fixture(scope="module")
+def dataset(data_dir):
+    return load_dataset(data_dir, image_size=IMAGE, chunk=CHUNK)
+
+
+def tiny_cfg():
+    return ditjax.PolicyConfig.preset("tiny", cameras=CAMS, image_size=IMAGE, proprio_dim=4, action_dim=3,
+                                      chunk=CHUNK)
+
+
+@pytest.fixture(scope="module")
+def policy():
+    return ditjax.make_policy(tiny_cfg())
+
+
+def tcfg(**kw):
+    base = dict(steps=6, batch_size=4, warmup_steps=2, save_every=3, log_every=2, lr=1e-3)
+    base.update(kw)
+    return train_lib.TrainConfig(**base)
+
+
+def leaves_equal(a, b):
+    la, lb = jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)
+    return len(la) == len(lb) and all(np.array_equal(np.asarray(x), np.asarray(y)) for x, y in zip(la, lb))
+
+
+def test_resume_reproduces_uninterrupted_run_bit_for_bit(policy, dataset, tmp_path):
+    full = train_lib.fit(policy, dataset, tcfg(), tmp_path / "full", meta={}, progress=False)
+    train_lib.fit(policy, dataset, tcfg(), tmp_path / "split", meta={}, progress=False, max_steps_this_run=3)
+    assert ckpt_lib.load_meta(tmp_path / "split")["step"] == 3
+    resumed = train_lib.fit(policy, dataset, tcfg(), tmp_path / "split", meta={}, progress=False, resume=True)
+    assert int(resumed.step) == int(full.step) == 6
+    assert leaves_equal(full.params, resumed.params)
+    assert leaves_equal(full.opt_state, resumed.opt_state)
+    # and the update actually changed the parameters
+    init = train_lib.init_state(policy, tcfg(), jax.random.split(jax.random.PRNGKey(0))[0])
+    assert not leaves_equal(init.params, full.params)
+    # the metrics log of the resumed run is continuous and ends at the last step
+    steps = [r["step"] for r in map(json.loads, (tmp_path / "split" / "metrics.jsonl").read_text().splitlines())]
+    assert steps == sorted(steps) and steps[-1] == 6 and len(set(steps)) == len(steps)
+
+
+def test_nan_loss_stops_after_saving_last_good_state(policy, dataset, tmp_path):
+    calls = {"n": 0}
+
+    def poison(batch):
+        calls["n"] += 1
+        if calls["n"] == 3:  # the batch of step 2
+            batch = dict(batch, proprio=np.full_like(batch["proprio"], np.nan))
+        return batch
+
+    with pytest.raises(train_lib.NonFiniteLossError, match="at step 2"):
+        train_lib.fit(policy, dataset, tcfg(save_every=100), tmp_path / "nan", meta={}, progress=False,
+                      batch_transform=poison)
+    template = train_lib.init_state(policy, tcfg(), jax.random.PRNGKey(0))
+    state, meta = train_lib.restore_state(tmp_path / "nan", template)
+    assert meta["step"] in (2, 3)  # step 2 was skipped; a later good step may have run before the check
+    assert all(np.isfinite(np.asarray(x)).all() for x in jax.tree_util.tree_leaves(state.params))
+
+
+def test_sigterm_saves_and_stops(policy, dataset, tmp_path):
+    calls = {"n": 0}
+
+    def send_term(batch):
+        calls["n"] += 1
+        if calls["n"] == 2:
+            os.kill(os.getpid(), signal.SIGTERM)
+        return batch
+
+    state = train_lib.fit(policy, dataset, tcfg(save_every=100), tmp_path / "term", meta={"note": "x"},
+                          progress=False, batch_transform=send_term)
+    assert int(state.step) == 2
+    meta = ckpt_lib.load_meta(tmp_path / "term")
+    assert meta["step"] == 2 and meta["note"] == "x"
+
+
+def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
+    tree = {"params": {"a": np.arange(3, dtype=np.float32), "b": [np.ones((2, 2), np.float32)]}}
+    ckpt_lib.save(tmp_path, 1, tree, {"x": 1})
+    (loaded,), meta = [ckpt_lib.load(tmp_path, tree)[0]["params"]], ckpt_lib.load_meta(tmp_path)
+    assert leaves_equal(loaded, tree["params"]) and meta["step"] == 1
+
+    def boom(*a, **k):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(ckpt_lib, "save_file", boom)
+    with pytest.raises(OSError):
+        ckpt_lib.save(tmp_path, 2, tree, {"x": 2})
+    assert ckpt_lib.load_meta(tmp_path)["step"] == 1  # the previous checkpoint is intact and still latest
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]
+    with pytest.raises(ckpt_lib.CheckpointError, match="missing"):
+        ckpt_lib.load(tmp_path, {"params": {"a": np.zeros(3, np.float32), "c": np.zeros(1, np.float32)}})
+    with pytest.raises(ckpt_lib.CheckpointError, match="shape"):
+        ckpt_lib.load(tmp_path, {"params": {"a": np.zeros(4, np.float32), "b": [np.ones((2, 2), np.float32)]}})
+
+
+SHARD_SCRIPT = textwrap.dedent("""
+    import os, sys, json
+    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    sys.path.insert(0, sys.argv[1])
+    import jax, numpy as np
+    import ditjax
+    from ditjax import train as T
+    from tests.test_train import tiny_cfg, CAMS, IMAGE, CHUNK
+    assert len(jax.devices()) == 4, jax.devices()
+    policy = ditjax.make_policy(tiny_cfg())
+    cfg = T.TrainConfig(steps=10, batch_size=8, warmup_steps=1, augment=True)
+    rng = np.random.default_rng(0)
+    batch = {"images": {c: rng.integers(0, 255, (8, *IMAGE, 3), dtype=np.uint8) for c in CAMS},
+             "proprio": rng.normal(size=(8, 4)).astype(np.float32),
+             "actions": rng.normal(size=(8, CHUNK, 3)).astype(np.float32),
+             "action_mask": np.ones((8, CHUNK), bool)}
+    out = {}
+    for n in (1, 4):
+        mesh = T.make_mesh(jax.devices()[:n])
+        state = T.replicate(T.init_state(policy, cfg, jax.random.PRNGKey(0)), mesh)
+        step = T.jit_train_step(T.make_train_step(policy, cfg, jax.random.PRNGKey(1)), mesh)
+        losses = []
+        for i in range(3):
+            state, m = step(state, T.shard_batch(batch, mesh))
+            losses.append(float(m["loss"]))
+        leaf = np.asarray(jax.tree_util.tree_leaves(state.params)[0]).ravel()[:8].tolist()
+        out[n] = {"losses": losses, "leaf": leaf,
+                  "sharded": str(T.shard_batch(batch, mesh)["proprio"].sharding.spec)}
+    print("RESULT" + json.dumps(out))
+""")
+
+
+def test_four_simulated_devices_match_one(tmp_path):
+    script = tmp_path / "shard.py"
+    script.write_text(SHARD_SCRIPT)
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    proc = subprocess.run([sys.executable, str(script), str(ROOT)], capture_output=True, text=True, env=env,
+                          cwd=ROOT, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    line = [l for l in proc.stdout.splitlines() if l.startswith("RESULT")][-1]
+    out = json.loads(line[len("RESULT"):])
+    one, four = out["1"], out["4"]
+    assert "data" in four["sharded"]
+    np.testing.assert_allclose(one["losses"], four["losses"], rtol=2e-5, atol=1e-6)
+    np.testing.assert_allclose(one["leaf"], four["leaf"], rtol=1e-4, atol=1e-6)
+    assert one["losses"][0] != one["losses"][-1]
+
+
+def test_cli_writes_checkpoint_metrics_and_curve(data_dir, tmp_path):
+    sys.path.insert(0, str(ROOT))
+    import train as train_cli
+    out = tmp_path / "run"
+    rc = train_cli.main(["--data", str(data_dir), "--preset", "tiny", "--steps", "4", "--batch-size", "4",
+                         "--out", str(out), "--log-every", "1", "--set", "warmup_steps=1", "--no-progress",
+                         "--cache", str(tmp_path / "cache")])
+    assert rc == 0
+    meta = ckpt_lib.load_meta(out)
+    assert meta["step"] == 4 and meta["policy_config"]["cameras"] == list(CAMS)
+    assert set(meta["stats"]) == {"proprio", "actions"}
+    rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    assert [r["step"] for r in rows] == [1, 2, 3, 4] and all(np.isfinite(r["loss"]) for r in rows)
+    assert (out / "loss_curve.png").stat().st_size > 1000
+    with pytest.raises(SystemExit, match="unknown field"):
+        train_cli.main(["--data", str(data_dir), "--set", "no_such_field=1"])

@@ -1,0 +1,195 @@
+"""Train a DiT-Block Policy (or a baseline) on MCAP demonstrations.
+
+    python train.py                                   # built-in default: scripted transfer-cube demos, tiny preset
+    python train.py --data DIR --preset dit_release --steps 100000 --out runs/NAME
+    python train.py --data DIR --out runs/NAME --resume                # continue a killed run exactly
+    python train.py --data DIR --set d_model=256 --set lr=1e-4         # override PolicyConfig / TrainConfig fields
+
+The run folder gets checkpoints (`ckpt_*/arrays.safetensors` + `meta.json`), `metrics.jsonl` and `loss_curve.png`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+# The built-in default job: small enough to finish on a 2-core CPU in about ten minutes.
+DEFAULT_TASK = "aloha_transfer_cube"
+DEFAULT_DATA = Path("data/default_aloha_transfer_cube")
+DEFAULT_EPISODES = 12
+DEFAULT_CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+DEFAULT_IMAGE_SIZE = (64, 64)
+DEFAULT_STEPS = 1500
+DEFAULT_BATCH = 32
+
+
+def parse_args(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--data", type=Path, help="folder of episode_*.mcap files (default: generate scripted demos)")
+    p.add_argument("--preset", default=None, help="policy preset (default: dit_release with --data, tiny without)")
+    p.add_argument("--out", type=Path, default=None, help="run folder (default runs/<preset>)")
+    p.add_argument("--steps", type=int, default=None, help="training steps")
+    p.add_argument("--batch-size", type=int, default=None)
+    p.add_argument("--lr", type=float, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--cameras", nargs="+", default=None, help="cameras to train on (default: all in the data)")
+    p.add_argument("--image-size", type=int, nargs=2, default=None, metavar=("H", "W"),
+                   help="training resolution (default: the data's)")
+    p.add_argument("--chunk", type=int, default=None, help="action chunk length H (default: the preset's)")
+    p.add_argument("--bf16", action="store_true", help="bfloat16 compute (float32 master params)")
+    p.add_argument("--ema", type=float, default=None, help="EMA decay of params, e.g. 0.999 (default off)")
+    p.add_argument("--no-augment", action="store_true", help="disable the random shift/crop augmentation")
+    p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
+    p.add_argument("--save-every", type=int, default=None)
+    p.add_argument("--log-every", type=int, default=None)
+    p.add_argument("--skip-bad", action="store_true", help="skip corrupt episodes instead of stopping")
+    p.add_argument("--cache", type=Path, default=None, help="decoded-dataset cache folder (default DATA/.cache)")
+    p.add_argument("--text-encoder", default="hashed",
+                   help="instruction encoder: 'hashed' (built-in, not pretrained) or a Hugging Face BERT folder")
+    p.add_argument("--eval-task", default=None, help="task for periodic closed-loop evaluation (default: data's)")
+    p.add_argument("--eval-every", type=int, default=None, help="evaluate every N steps (0: never)")
+    p.add_argument("--eval-episodes", type=int, default=None)
+    p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
+                   help="override any PolicyConfig or TrainConfig field (JSON value), repeatable")
+    p.add_argument("--no-progress", action="store_true")
+    return p.parse_args(argv)
+
+
+def _parse_value(text: str):
+    try:
+        return json.loads(text)
+    except json.JSONDecodeError:
+        return text
+
+
+def split_overrides(pairs, policy_fields, train_fields):
+    """`--set a=b` pairs -> (policy overrides, train overrides), with a clear error for unknown fields."""
+    pol, tr = {}, {}
+    for pair in pairs:
+        if "=" not in pair:
+            raise SystemExit(f"--set {pair!r}: expected FIELD=VALUE")
+        name, value = pair.split("=", 1)
+        value = _parse_value(value)
+        if isinstance(value, list):
+            value = tuple(value)
+        if name in policy_fields:
+            pol[name] = value
+        elif name in train_fields:
+            tr[name] = value
+        else:
+            raise SystemExit(f"--set {name}: unknown field. PolicyConfig fields: {sorted(policy_fields)}; "
+                             f"TrainConfig fields: {sorted(train_fields)}")
+    return pol, tr
+
+
+def ensure_default_data(path: Path) -> Path:
+    """Generate the built-in default dataset (scripted transfer-cube demos) unless it is already there."""
+    from ditjax.data.episode import episode_paths
+    if path.exists() and len(episode_paths(path)) >= DEFAULT_EPISODES:
+        print(f"default data: reusing {len(episode_paths(path))} episodes in {path}")
+        return path
+    from envs.generate import generate
+    print(f"default data: generating {DEFAULT_EPISODES} scripted {DEFAULT_TASK} demonstrations into {path}")
+    generate(DEFAULT_TASK, DEFAULT_EPISODES, path, cameras=DEFAULT_CAMERAS, image_size=DEFAULT_IMAGE_SIZE, seed=0)
+    return path
+
+
+def main(argv=None):
+    args = parse_args(argv)
+    from ditjax.train import TrainConfig, maybe_initialize_distributed
+    maybe_initialize_distributed()
+    import ditjax
+    from ditjax import train as train_lib
+    from ditjax import data as ds_lib
+    from ditjax.data.normalize import stats_to_dict
+
+    builtin = args.data is None
+    data_dir = ensure_default_data(DEFAULT_DATA) if builtin else args.data
+    if not data_dir.exists():
+        raise SystemExit(f"--data {data_dir}: no such folder")
+    preset = args.preset or ("tiny" if builtin else "dit_release")
+    out = args.out or Path("runs") / (f"default_{preset}" if builtin else preset)
+
+    policy_fields = {f.name for f in dataclasses.fields(ditjax.PolicyConfig)}
+    train_fields = {f.name for f in dataclasses.fields(TrainConfig)}
+    pol_over, tr_over = split_overrides(args.set, policy_fields, train_fields)
+
+    paths = ds_lib.episode_paths(data_dir)
+    if not paths:
+        raise SystemExit(f"--data {data_dir}: no episode_*.mcap files")
+    first = ds_lib.read_episode_info(paths[0])
+    cameras = tuple(args.cameras) if args.cameras else first.cameras
+    image_size = tuple(args.image_size) if args.image_size else tuple(first.image_shapes[cameras[0]])
+    chunk = args.chunk or pol_over.get("chunk") or ditjax.PolicyConfig.preset(preset).chunk
+    dataset = ds_lib.load_dataset(data_dir, image_size=image_size, chunk=chunk, cameras=cameras,
+                                  cache_dir=args.cache, skip_bad=args.skip_bad)
+    cfg_kwargs = dict(cameras=dataset.cameras, image_size=dataset.image_size,
+                      proprio_dim=dataset.manifest["proprio_dim"], action_dim=dataset.manifest["action_dim"])
+    if args.chunk:
+        cfg_kwargs["chunk"] = args.chunk
+    if args.bf16:
+        cfg_kwargs["compute_dtype"] = "bfloat16"
+    cfg_kwargs.update(pol_over)
+    pcfg = ditjax.PolicyConfig.preset(preset, **cfg_kwargs)
+    if pcfg.chunk != dataset.chunk:
+        raise SystemExit(f"policy chunk {pcfg.chunk} != dataset chunk {dataset.chunk}; pass --chunk")
+
+    tr_kwargs = {"seed": args.seed}
+    if builtin:
+        tr_kwargs.update(steps=DEFAULT_STEPS, batch_size=DEFAULT_BATCH, warmup_steps=100, save_every=500, lr=1e-3)
+    for name, value in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
+                        ("ema", args.ema), ("save_every", args.save_every), ("log_every", args.log_every),
+                        ("eval_every", args.eval_every), ("eval_episodes", args.eval_episodes)):
+        if value is not None:
+            tr_kwargs[name] = value
+    if args.no_augment:
+        tr_kwargs["augment"] = False
+    tr_kwargs.update(tr_over)
+    tcfg = TrainConfig(**tr_kwargs)
+
+    goal_table = None
+    if pcfg.goal_dim:
+        from ditjax.text import load_text_encoder
+        encoder = load_text_encoder(args.text_encoder)
+        goal_table = encoder.encode(list(dataset.instructions))
+        if goal_table.shape[1] != pcfg.goal_dim:
+            raise SystemExit(f"text encoder {args.text_encoder} gives {goal_table.shape[1]}-D embeddings, "
+                             f"the policy expects goal_dim={pcfg.goal_dim}; pass --set goal_dim="
+                             f"{goal_table.shape[1]}")
+
+    def add_goal(batch):
+        if goal_table is not None:
+            batch = dict(batch, goal=goal_table[batch["instruction"]])
+        return batch
+
+    policy = ditjax.make_policy(pcfg)
+    meta = {"policy_config": dataclasses.asdict(pcfg), "train_config": dataclasses.asdict(tcfg),
+            "stats": stats_to_dict(dataset.stats), "task": first.task, "instructions": list(dataset.instructions),
+            "data": str(data_dir), "fps": dataset.fps, "text_encoder": args.text_encoder if pcfg.goal_dim else None}
+    evaluate = None
+    if tcfg.eval_every:
+        from ditjax.evaluation import make_periodic_eval
+        evaluate = make_periodic_eval(policy, meta, task=args.eval_task or first.task,
+                                      episodes=tcfg.eval_episodes, goal_table=goal_table)
+
+    import jax
+    n = ditjax.count_params(jax.eval_shape(policy.init, jax.random.PRNGKey(0)))
+    print(f"preset {preset}: {n / 1e6:.2f}M parameters, cameras {pcfg.cameras}, images {pcfg.image_size}, "
+          f"chunk {pcfg.chunk}; {len(dataset)} samples from {dataset.num_episodes} episodes; run folder {out}")
+    try:
+        train_lib.fit(policy, dataset, tcfg, out, meta=meta, resume=args.resume, evaluate=evaluate,
+                      progress=not args.no_progress, batch_transform=add_goal)
+    except train_lib.NonFiniteLossError as err:
+        print(f"stopped: {err}", file=sys.stderr)
+        return 2
+    curve = out / "loss_curve.png"
+    if curve.exists():
+        print(f"loss curve: {curve}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
