@@ -1,0 +1,34 @@
+"""Batched MJX simulation environments (ALOHA ports of ACT's sim tasks).
+
+    env = envs.make("aloha_transfer_cube", cameras=("cam_high",), image_size=(128, 128))
+    state = env.reset(key); state = env.step(state, action)     # one world; batch with jax.vmap
+"""
+
+from envs.core import Env, EnvState
+from envs.tasks import REGISTRY as _REGISTRY
+
+TASKS = tuple(_REGISTRY)
+ALL_CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
+
+
+def make(name: str, cameras: tuple = ALL_CAMERAS, image_size=(128, 128)) -> Env:
+    """Builds task `name` (see `envs.TASKS`); `cameras=()` gives state-only observations."""
+    if name not in _REGISTRY:
+        raise ValueError(f"unknown task {name!r}; registered tasks: {TASKS}")
+    cameras = tuple(cameras)
+    factory = None
+    if cameras:
+        try:
+            from envs import render  # imported lazily: rendering is optional
+        except ImportError as err:
+            raise ImportError(
+                f"cameras {cameras} need envs.render (make_renderer), which could not be imported "
+                f"({err}); pass cameras=() for state-only observations") from err
+
+        def factory(mj_model, cams, height, width):
+            return render.make_renderer(mj_model, cams, height, width)
+
+    return _REGISTRY[name](cameras=cameras, image_size=image_size, renderer_factory=factory)
+
+
+__all__ = ["Env", "EnvState", "TASKS", "ALL_CAMERAS", "make"]

@@ -1,0 +1,156 @@
+"""Functional environment API (brax / mujoco_playground style) with per-world NaN isolation.
+
+An `Env` is written for ONE world: `reset(key) -> EnvState`, `step(state, action) -> EnvState`,
+both pure and jit-able; batch them with `jax.vmap`. The static `mjx.Model` lives on the env object.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+from mujoco import mjx
+
+
+@dataclasses.dataclass(frozen=True)
+class EnvState:
+    """State of one world. `obs = {"images": {cam: uint8[H,W,3]}, "proprio": f32[P]}`."""
+
+    data: Any            # mjx.Data
+    obs: dict
+    reward: jax.Array    # f32[]
+    done: jax.Array      # bool[]
+    success: jax.Array   # f32[] in [0, 1], latched: 1 once the success rule held at some step
+    metrics: dict        # str -> f32[], includes "progress"
+    info: dict           # "step" int32[], "diverged" bool[], "instruction" int32[]
+
+    def replace(self, **kw) -> "EnvState":
+        return dataclasses.replace(self, **kw)
+
+
+jax.tree_util.register_dataclass(
+    EnvState, data_fields=["data", "obs", "reward", "done", "success", "metrics", "info"], meta_fields=[])
+
+
+def contact_arrays(data):
+    """(geom ids int32[ncon, 2], signed distance f32[ncon]) of an mjx.Data, across MJX versions."""
+    impl = getattr(data, "_impl", None)
+    contact = getattr(impl, "contact", None) if impl is not None else None
+    if contact is None:
+        contact = data.contact
+    return contact.geom, contact.dist
+
+
+def _sanitize(x):
+    """Replaces non-finite floats by 0 so a frozen, diverged world carries no NaN/inf."""
+    if isinstance(x, jax.Array) and jnp.issubdtype(x.dtype, jnp.floating):
+        return jnp.nan_to_num(x, nan=0.0, posinf=0.0, neginf=0.0)
+    return x
+
+
+def _all_finite(data) -> jax.Array:
+    return jnp.all(jnp.isfinite(data.qpos)) & jnp.all(jnp.isfinite(data.qvel))
+
+
+class Env:
+    """Base class: physics stepping, episode bookkeeping and divergence handling.
+
+    Subclasses define `_reset_data(key, data) -> (data, instruction_index)`, `_ctrl(action)`,
+    `_proprio(data)` and `_evaluate(data) -> (reward, success_now, progress_now)`.
+    """
+
+    name: str = ""
+    robot: str = ""
+    instructions: tuple = ()
+    action_dim: int = 0
+    proprio_dim: int = 0
+    horizon: int = 0
+    control_dt: float = 0.0
+
+    def __init__(self, mj_model: mujoco.MjModel, *, cameras: tuple = (), image_size=(128, 128),
+                 renderer_factory: Callable | None = None):
+        self.mj_model = mj_model
+        self.mjx_model = mjx.put_model(mj_model)
+        self.cameras = tuple(cameras)
+        self.image_size = tuple(int(s) for s in image_size)
+        n_sub = self.control_dt / mj_model.opt.timestep
+        if abs(n_sub - round(n_sub)) > 1e-6:
+            raise ValueError(f"control_dt {self.control_dt} is not a multiple of the MJCF timestep "
+                             f"{mj_model.opt.timestep}")
+        self.n_substeps = int(round(n_sub))
+        self.fps = 1.0 / self.control_dt
+        known = [mj_model.camera(i).name for i in range(mj_model.ncam)]
+        for cam in self.cameras:
+            if cam not in known:
+                raise ValueError(f"unknown camera {cam!r} for {self.name}; available: {known}")
+        self._renderer = None
+        if self.cameras:
+            if renderer_factory is None:
+                raise ValueError("cameras were requested but no renderer factory was given")
+            h, w = self.image_size
+            self._renderer = renderer_factory(mj_model, self.cameras, h, w)
+
+    # ------------------------------------------------------------------ subclass hooks
+    def _reset_data(self, key, data):
+        raise NotImplementedError
+
+    def _ctrl(self, action):
+        raise NotImplementedError
+
+    def _proprio(self, data):
+        raise NotImplementedError
+
+    def _evaluate(self, data):
+        raise NotImplementedError
+
+    # ------------------------------------------------------------------ API
+    def _obs(self, data) -> dict:
+        images = {}
+        if self._renderer is not None:
+            rgb = self._renderer(data).rgb
+            images = {cam: rgb[i] for i, cam in enumerate(self.cameras)}
+        return {"images": images, "proprio": jnp.nan_to_num(self._proprio(data)).astype(jnp.float32)}
+
+    def reset(self, key) -> EnvState:
+        """Randomised initial state of one world."""
+        data = mjx.make_data(self.mjx_model)
+        data, instruction = self._reset_data(key, data)
+        data = mjx.forward(self.mjx_model, data)
+        return EnvState(
+            data=data, obs=self._obs(data), reward=jnp.float32(0.0),
+            done=jnp.array(False), success=jnp.float32(0.0),
+            metrics={"progress": jnp.float32(0.0), "stage": jnp.float32(0.0)},
+            info={"step": jnp.int32(0), "diverged": jnp.array(False),
+                  "instruction": jnp.asarray(instruction, jnp.int32)},
+        )
+
+    def step(self, state: EnvState, action) -> EnvState:
+        """Applies a `action_dim` action for one control step (`n_substeps` physics steps).
+
+        A world whose qpos/qvel become non-finite ends its episode as a failure: done=True,
+        success=0, info["diverged"]=True, and its data is frozen at the last (sanitised) state.
+        """
+        action = jnp.asarray(action, jnp.float32)
+        old = state.data
+        data = old.replace(ctrl=self._ctrl(action))
+        data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
+        diverged = state.info["diverged"] | ~_all_finite(data)
+        frozen = jax.tree_util.tree_map(_sanitize, old)
+        data = jax.tree_util.tree_map(lambda new, keep: jnp.where(diverged, keep, new), data, frozen)
+        reward, success_now, progress = self._evaluate(data)
+        step = state.info["step"] + 1
+        ok = ~diverged
+        success = jnp.where(ok, jnp.maximum(state.success, success_now.astype(jnp.float32)), 0.0)
+        progress = jnp.where(ok, jnp.maximum(state.metrics["progress"], progress), 0.0)
+        stage = jnp.where(ok, jnp.maximum(state.metrics["stage"], reward), 0.0)
+        info = dict(state.info, step=step, diverged=diverged)
+        return EnvState(
+            data=data, obs=self._obs(data), reward=jnp.where(ok, reward, 0.0).astype(jnp.float32),
+            done=(step >= self.horizon) | diverged, success=success.astype(jnp.float32),
+            metrics=dict(state.metrics, progress=progress.astype(jnp.float32), stage=stage.astype(jnp.float32)),
+            info=info,
+        )

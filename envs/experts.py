@@ -1,0 +1,285 @@
+"""Batched scripted experts for the ALOHA tasks: end-effector waypoints + damped-least-squares IK.
+
+Like ACT's scripted policies, each expert interpolates gripper waypoints in time; unlike them, the
+waypoints are randomised per episode from a key (timing, approach height, grasp offsets, pitch,
+meeting point), and later waypoints may be anchored to the live state (the cube's position for
+the hand-over, the grasp offset of the held object for the insertion), which makes the expert
+robust to objects shifting in the grasp. Everything is pure JAX: `init`/`act` are jit/vmap-able.
+
+    expert = make_expert(env)
+    plan = expert.init(key, state)
+    action, plan = expert.act(plan, state)
+    traj, success = run_episodes(env, keys)      # whole batch in one jitted lax.scan
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from envs import aloha
+
+OPEN, CLOSED = 1.0, 0.0
+
+
+@dataclasses.dataclass(frozen=True)
+class Plan:
+    """Per-arm waypoint tracks (arm 0 = left, 1 = right) and the IK warm start."""
+
+    times: jax.Array   # f32[2, K] control step of each waypoint (increasing)
+    pos: jax.Array     # f32[2, K, 3] end-effector position (world, or offset from the anchor)
+    rel: jax.Array     # f32[2, K] weight of the live anchor added to `pos`
+    quat: jax.Array    # f32[2, K, 4] gripper orientation (w, x, y, z)
+    grip: jax.Array    # f32[2, K] gripper opening in [0, 1]
+    q: jax.Array       # f32[2, 6] last IK solution
+    t: jax.Array       # int32[] control step
+
+    def replace(self, **kw) -> "Plan":
+        return dataclasses.replace(self, **kw)
+
+
+jax.tree_util.register_dataclass(
+    Plan, data_fields=["times", "pos", "rel", "quat", "grip", "q", "t"], meta_fields=[])
+
+
+@dataclasses.dataclass(frozen=True)
+class Expert:
+    """`init(key, state) -> Plan`; `act(plan, state) -> (action f32[14], plan)`."""
+
+    init: Callable
+    act: Callable
+
+
+def _wp(t, pos, rot, grip, rel=0.0):
+    return {"t": t, "pos": pos, "quat": aloha.mat_to_quat(rot), "grip": grip, "rel": rel}
+
+
+def _stack(tracks, horizon):
+    """Two lists of waypoints -> padded arrays (the shorter track repeats its last waypoint)."""
+    k = max(len(tr) for tr in tracks)
+    out = {f: [] for f in ("t", "pos", "quat", "grip", "rel")}
+    for tr in tracks:
+        tr = list(tr) + [dict(tr[-1], t=horizon + 1.0 + i) for i in range(k - len(tr))]
+        for f in out:
+            out[f].append(jnp.stack([jnp.asarray(w[f], jnp.float32) for w in tr]))
+    return {f: jnp.stack(v) for f, v in out.items()}
+
+
+def _schedule(key, durations, jitter=(0.85, 1.15), limit=390.0):
+    """Cumulative waypoint times from nominal phase durations, each scaled by a random factor;
+    rescaled if the sequence would end after `limit` steps."""
+    scale = jax.random.uniform(key, (len(durations),), minval=jitter[0], maxval=jitter[1])
+    d = jnp.asarray(durations, jnp.float32) * scale
+    times = jnp.cumsum(d)
+    times = times * jnp.minimum(1.0, limit / times[-1])
+    return jnp.concatenate([jnp.zeros(1), times])
+
+
+def _uniform(key, lo, hi, shape=()):
+    return jax.random.uniform(key, shape, minval=jnp.asarray(lo, jnp.float32), maxval=jnp.asarray(hi, jnp.float32))
+
+
+def _arm_q(state):
+    qpos = state.data.qpos
+    return jnp.stack([qpos[0:6], qpos[8:14]])
+
+
+def _current_ee(env, state):
+    q = _arm_q(state)
+    return [env.kinematics[a].fk(q[i]) for i, a in enumerate(aloha.ARMS)]
+
+
+def _interp(plan, arm, t, anchor):
+    times = plan.times[arm]
+    i = jnp.clip(jnp.sum(times <= t) - 1, 0, times.shape[0] - 2)
+    f = jnp.clip((t - times[i]) / jnp.maximum(times[i + 1] - times[i], 1e-6), 0.0, 1.0)
+    p0 = plan.pos[arm, i] + plan.rel[arm, i] * anchor
+    p1 = plan.pos[arm, i + 1] + plan.rel[arm, i + 1] * anchor
+    q0, q1 = plan.quat[arm, i], plan.quat[arm, i + 1]
+    q1 = jnp.where(jnp.dot(q0, q1) < 0, -q1, q1)
+    quat = (1 - f) * q0 + f * q1
+    grip = (1 - f) * plan.grip[arm, i] + f * plan.grip[arm, i + 1]
+    return (1 - f) * p0 + f * p1, quat / jnp.linalg.norm(quat), grip
+
+
+def _make(env, build: Callable, anchor: Callable) -> Expert:
+    """Shared init/act around a task's waypoint builder and live-anchor function."""
+
+    def init(key, state):
+        tracks = build(key, state)
+        arr = _stack(tracks, env.horizon)
+        return Plan(times=arr["t"], pos=arr["pos"], rel=arr["rel"], quat=arr["quat"], grip=arr["grip"],
+                    q=_arm_q(state), t=jnp.int32(0))
+
+    def act(plan, state):
+        anchors = anchor(state)
+        t = plan.t.astype(jnp.float32) + 1.0      # target for the end of this control step
+        qs, grips = [], []
+        for i, arm in enumerate(aloha.ARMS):
+            pos, quat, grip = _interp(plan, i, t, anchors[i])
+            qs.append(env.kinematics[arm].ik(plan.q[i], pos, aloha.quat_to_mat(quat)))
+            grips.append(grip)
+        action = jnp.concatenate([qs[0], grips[0][None], qs[1], grips[1][None]]).astype(jnp.float32)
+        return action, plan.replace(q=jnp.stack(qs), t=plan.t + 1)
+
+    return Expert(init=init, act=act)
+
+
+# ----------------------------------------------------------------------------------------------
+# Transfer cube (ACT PickAndTransferPolicy, re-timed and randomised).
+
+def _transfer_cube_expert(env) -> Expert:
+    def build(key, state):
+        keys = jax.random.split(key, 8)
+        (left_start, left_rot0), (right_start, right_rot0) = _current_ee(env, state)
+        cube = env.cube_pos(state.data)
+        # Right gripper points at -x (towards the left arm), pitched down; fingers close along y.
+        pitch = jnp.deg2rad(_uniform(keys[0], 50.0, 70.0))
+        pick_rot = aloha.mat_from_euler_zyx(jnp.pi, pitch)
+        approach = _uniform(keys[1], 0.05, 0.09)
+        grasp = jnp.stack([_uniform(keys[2], -0.006, 0.006), 0.0, _uniform(keys[3], 0.004, 0.01)])
+        meet = jnp.array([0.0, 0.5, 0.25]) + _uniform(keys[4], [-0.03, -0.04, -0.03], [0.03, 0.04, 0.03], (3,))
+        # Left gripper horizontal, rolled 90 deg so its fingers close on the cube's top and bottom.
+        meet_rot = aloha.mat_from_euler_zyx(0.0, 0.0, jnp.pi / 2)
+        left_in = jnp.stack([_uniform(keys[5], -0.008, 0.002), 0.0, _uniform(keys[6], -0.003, 0.003)])
+        # Phases: right above cube, down, close, lift, to meet | left to the cube, close, wait,
+        # right opens, both retreat. The right gripper opens only once the left one has closed
+        # (ACT opens it while the left closes, which can drop the cube).
+        ts = _schedule(keys[7], [90, 40, 35, 30, 25, 12, 40, 30, 15, 20, 45])
+        right = [
+            _wp(ts[0], right_start, right_rot0, CLOSED),
+            _wp(ts[1], cube + jnp.array([grasp[0], 0.0, approach]), pick_rot, OPEN),    # above cube
+            _wp(ts[2], cube + grasp, pick_rot, OPEN),                                   # go down
+            _wp(ts[3], cube + grasp, pick_rot, CLOSED),                                 # close
+            _wp(ts[4], meet + jnp.array([0.05, 0.0, 0.0]), pick_rot, CLOSED),           # lift
+            _wp(ts[5], meet, pick_rot, CLOSED),                                         # to meet point
+            _wp(ts[9], meet, pick_rot, CLOSED),
+            _wp(ts[10], meet, pick_rot, OPEN),                                          # release
+            _wp(ts[11], meet + jnp.array([0.12, 0.0, 0.02]), pick_rot, OPEN),           # retreat
+        ]
+        left_pre = jnp.array([-0.1, 0.0, 0.0])
+        left = [
+            _wp(0.0, left_start, left_rot0, CLOSED),
+            _wp(ts[6] * 0.6, meet + left_pre, meet_rot, OPEN),                          # approach
+            _wp(ts[6], meet + left_pre, meet_rot, OPEN),
+            _wp(ts[7], left_in, meet_rot, OPEN, rel=1.0),                               # around cube
+            _wp(ts[8], left_in, meet_rot, CLOSED, rel=1.0),                             # close
+            _wp(ts[10], left_in, meet_rot, CLOSED, rel=1.0),
+            _wp(ts[11], meet + jnp.array([-0.1, 0.0, 0.02]), meet_rot, CLOSED),         # pull away
+        ]
+        return left, right
+
+    def anchor(state):
+        return jnp.stack([env.cube_pos(state.data), jnp.zeros(3)])
+
+    return _make(env, build, anchor)
+
+
+# ----------------------------------------------------------------------------------------------
+# Insertion (ACT InsertionPolicy, with the meeting done in object coordinates).
+
+def _insertion_expert(env) -> Expert:
+    from envs.tasks import insertion as task
+
+    def build(key, state):
+        keys = jax.random.split(key, 12)
+        (left_start, left_rot0), (right_start, right_rot0) = _current_ee(env, state)
+        peg, _ = env.peg_pose(state.data)
+        socket, _ = env.socket_pose(state.data)
+        pitch_l = jnp.deg2rad(_uniform(keys[0], 50.0, 70.0))
+        pitch_r = jnp.deg2rad(_uniform(keys[1], 50.0, 70.0))
+        rot_l = aloha.mat_from_euler_zyx(0.0, pitch_l)          # left points +x
+        rot_r = aloha.mat_from_euler_zyx(jnp.pi, pitch_r)       # right points -x
+        approach_l = _uniform(keys[2], 0.05, 0.09)
+        approach_r = _uniform(keys[3], 0.05, 0.09)
+        grasp_l = jnp.stack([_uniform(keys[4], -0.015, 0.015), 0.0, _uniform(keys[5], 0.006, 0.012)])
+        grasp_r = jnp.stack([_uniform(keys[6], 0.0, 0.02), 0.0, _uniform(keys[7], 0.012, 0.016)])
+        meet = jnp.array([0.0, 0.5, 0.15]) + _uniform(keys[8], [-0.03, -0.04, -0.02], [0.03, 0.04, 0.03], (3,))
+        push = _uniform(keys[9], 0.004, 0.012)
+        ts = _schedule(keys[10], [110, 45, 40, 60, 30, 50])
+        # Object-frame targets: the socket centre and the peg centre; touching the pin needs the
+        # peg's tip (centre - 0.06 x) at the pin's tip (socket centre + 0.04 x).
+        reach = task.PEG_HALF[0] + task.PIN_TIP
+        socket_final = meet - jnp.array([0.5 * reach, 0.0, 0.0])
+        peg_final = socket_final + jnp.array([reach - push, 0.0, 0.0])
+        left = [
+            _wp(ts[0], left_start, left_rot0, CLOSED),
+            _wp(ts[1], socket + grasp_l + jnp.array([0.0, 0.0, approach_l]), rot_l, OPEN),
+            _wp(ts[2], socket + grasp_l, rot_l, OPEN),
+            _wp(ts[3], socket + grasp_l, rot_l, CLOSED),
+            _wp(ts[4], socket_final - jnp.array([0.05, 0.0, 0.0]), rot_l, CLOSED, rel=1.0),
+            _wp(ts[5], socket_final, rot_l, CLOSED, rel=1.0),
+        ]
+        right = [
+            _wp(ts[0], right_start, right_rot0, CLOSED),
+            _wp(ts[1], peg + grasp_r + jnp.array([0.0, 0.0, approach_r]), rot_r, OPEN),
+            _wp(ts[2], peg + grasp_r, rot_r, OPEN),
+            _wp(ts[3], peg + grasp_r, rot_r, CLOSED),
+            _wp(ts[4], peg_final + jnp.array([0.08, 0.0, 0.0]), rot_r, CLOSED, rel=1.0),   # line up
+            _wp(ts[5], peg_final + jnp.array([0.04, 0.0, 0.0]), rot_r, CLOSED, rel=1.0),
+            _wp(ts[6], peg_final, rot_r, CLOSED, rel=1.0),                                # push in
+        ]
+        return left, right
+
+    def anchor(state):
+        # Live grasp offsets (gripper minus held object); with rel=1 the waypoint is then the
+        # object's target position, whatever slip happened during the grasp and lift.
+        (left_ee, _), (right_ee, _) = _current_ee(env, state)
+        peg, _ = env.peg_pose(state.data)
+        socket, _ = env.socket_pose(state.data)
+        return jnp.stack([left_ee - socket, right_ee - peg])
+
+    return _make(env, build, anchor)
+
+
+_EXPERTS = {"aloha_transfer_cube": _transfer_cube_expert, "aloha_insertion": _insertion_expert}
+
+
+def make_expert(env) -> Expert:
+    """The scripted expert of `env`'s task."""
+    if env.name not in _EXPERTS:
+        raise ValueError(f"no scripted expert for task {env.name!r}; available: {tuple(_EXPERTS)}")
+    return _EXPERTS[env.name](env)
+
+
+def _rollout_fn(env, expert):
+    def one(key):
+        key_reset, key_plan = jax.random.split(key)
+        state = env.reset(key_reset)
+        plan = expert.init(key_plan, state)
+
+        def body(carry, _):
+            state, plan = carry
+            action, plan = expert.act(plan, state)
+            out = {"images": state.obs["images"], "proprio": state.obs["proprio"], "actions": action}
+            state = env.step(state, action)
+            out.update(reward=state.reward, progress=state.metrics["progress"])
+            return (state, plan), out
+
+        (state, _), traj = jax.lax.scan(body, (state, plan), None, length=env.horizon)
+        traj["diverged"] = state.info["diverged"]
+        traj["instruction"] = state.info["instruction"]
+        return traj, state.success
+
+    return jax.jit(jax.vmap(one))
+
+
+def run_episodes(env, keys, expert: Expert | None = None):
+    """Runs the expert on `len(keys)` episodes in one jitted, vmapped lax.scan.
+
+    Returns (traj, success f32[B]); traj holds per-step "images" {cam: uint8[B,T,H,W,3]},
+    "proprio" f32[B,T,P] and "actions" f32[B,T,A] (observation at t and the action taken at t),
+    "reward"/"progress" f32[B,T] (after the action), and per-episode "diverged", "instruction".
+    """
+    cache = env.__dict__.setdefault("_expert_rollouts", {})
+    if expert is None:
+        if "default" not in cache:
+            cache["default"] = _rollout_fn(env, make_expert(env))
+        fn = cache["default"]
+    else:
+        fn = cache.setdefault(id(expert), _rollout_fn(env, expert))
+    return fn(keys)
