@@ -156,6 +156,11 @@ def _tensor_to_numpy(ref: _TensorRef, path: str) -> np.ndarray:
         raise CheckpointFormatError(
             f"{path}: tensor view (offset {ref.offset}, size {ref.size}, stride {ref.stride}) reaches element "
             f"{last} of storage {ref.storage.key} which has {data.size}")
+    n_out = int(np.prod(ref.size, dtype=object))
+    if n_out > 16 * data.size + 2**24:
+        # Zero strides (expanded views) are legal, but a crafted file could ask for a petabyte from 4 bytes.
+        raise CheckpointFormatError(f"{path}: tensor of size {ref.size} from a {data.size}-element storage "
+                                    "expands it implausibly; refusing")
     item = data.dtype.itemsize
     view = np.lib.stride_tricks.as_strided(
         data[ref.offset:], shape=ref.size, strides=tuple(s * item for s in ref.stride), writeable=False)
@@ -242,6 +247,9 @@ def flatten_state(tree, *, sep: str = ".") -> dict[str, np.ndarray]:
     Python ints/floats/bools become 0-d arrays; strings and None are dropped (they are metadata such as an
     optimizer's hyper-parameters, not weights).
     """
+    if not isinstance(tree, (dict, list, tuple)):
+        raise CheckpointFormatError(f"expected a dict or list of tensors, got {type(tree).__name__}; "
+                                    "use load_torch_file(path, flatten=False) for other objects")
     out: dict[str, np.ndarray] = {}
 
     def visit(prefix: str, node):
@@ -249,10 +257,10 @@ def flatten_state(tree, *, sep: str = ".") -> dict[str, np.ndarray]:
             items = node.items()
         elif isinstance(node, (list, tuple)):
             items = enumerate(node)
-        elif isinstance(node, np.ndarray):
+        elif isinstance(node, np.ndarray) or hasattr(node, "__array__"):  # numpy, jax (or CPU torch) arrays
             if prefix in out:
                 raise CheckpointFormatError(f"flattening gives key '{prefix}' twice; load with flatten=False")
-            out[prefix] = node
+            out[prefix] = np.asarray(node)
             return
         elif isinstance(node, (bool, int, float)):
             return visit(prefix, np.asarray(node))
@@ -322,8 +330,7 @@ def load_safetensors(path) -> dict[str, np.ndarray]:
 def load_state_dict(path_or_obj) -> dict[str, np.ndarray]:
     """A flat `{key: np.ndarray}` from a torch.save file, a .safetensors file, or a dict of arrays."""
     if isinstance(path_or_obj, dict):
-        return flatten_state({k: np.asarray(v) if not isinstance(v, (dict, list, tuple)) else v
-                              for k, v in path_or_obj.items()})
+        return flatten_state(path_or_obj)
     path = os.fspath(path_or_obj)
     if not os.path.isfile(path):
         raise FileNotFoundError(f"no checkpoint at {path}")

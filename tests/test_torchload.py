@@ -124,6 +124,15 @@ def test_handmade_view_and_out_of_bounds_view(tmp_path):
     # offset 2 + (3-1)*3 + (4-1)*1 = 11 is past the 10-element storage: must not read out of bounds.
     with pytest.raises(CheckpointFormatError, match="reaches element 11"):
         torchload.load_torch_file(bad)
+    # zero strides are bounds-safe but must not expand 10 elements into 10**12
+    huge = tmp_path / "huge.pt"
+    with zipfile.ZipFile(huge, "w") as zf:
+        zf.writestr("x/data.pkl", _handmade_tensor_pickle(10, 0, (10**6, 10**6), (0, 0)))
+        zf.writestr("x/data/0", data)
+    with pytest.raises(CheckpointFormatError, match="implausibly"):
+        torchload.load_torch_file(huge, flatten=False)
+    with pytest.raises(CheckpointFormatError, match="flatten=False"):
+        torchload.load_torch_file(ok)  # a bare tensor has no keys to flatten into
 
 
 def test_not_a_checkpoint(tmp_path):
@@ -166,9 +175,12 @@ def test_safetensors_and_dict_inputs(tmp_path):
     assert got.dtype == ml_dtypes.bfloat16
     np.testing.assert_array_equal(got.astype(np.float32), bf.astype(np.float32))
 
-    nested = torchload.load_state_dict({"a": {"b": w}, "c": [idx], "n": 3})
-    assert set(nested) == {"a.b", "c.0", "n"}
+    import jax.numpy as jnp
+
+    nested = torchload.load_state_dict({"a": {"b": w}, "c": [jnp.asarray(idx, jnp.int32)], "n": 3, "note": "x"})
+    assert set(nested) == {"a.b", "c.0", "n"}  # strings are metadata, dropped
     np.testing.assert_array_equal(nested["a.b"], w)
+    assert isinstance(nested["c.0"], np.ndarray) and nested["c.0"].tolist() == [5, -7]
 
     # torch's own file goes through the same entry point
     assert "blocks.0.proj.weight" in torchload.load_state_dict(os.path.join(FIXTURES, "torch_state.pt"))
