@@ -1,6 +1,5 @@
 """Torch-free checkpoint reader: real torch.save fixtures, safetensors, and refusal of malicious pickles."""
 
-import io
 import json
 import os
 import pickle
