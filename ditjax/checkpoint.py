@@ -86,7 +86,9 @@ def save(run_dir, step: int, trees: dict[str, Any], meta: dict, *, keep: int = 2
     final = run_dir / f"ckpt_{step:08d}"
     tmp = Path(tempfile.mkdtemp(prefix=f".tmp_ckpt_{step:08d}_", dir=run_dir))
     try:
-        save_file({k: np.ascontiguousarray(v) for k, v in arrays.items()}, str(tmp / ARRAYS))
+        # (np.ascontiguousarray would turn 0-d arrays such as optimiser step counts into shape (1,))
+        save_file({k: v if v.flags.c_contiguous else v.copy(order="C") for k, v in arrays.items()},
+                  str(tmp / ARRAYS))
         body = dict(meta, step=int(step), format_version=FORMAT_VERSION, trees=sorted(k for k, v in trees.items()
                                                                                         if v is not None))
         (tmp / META).write_text(json.dumps(body, indent=1, default=_to_json))
