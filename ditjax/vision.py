@@ -1,0 +1,283 @@
+"""Image tokenizers: one camera's uint8 NHWC images -> a grid of visual tokens [B, (H/32)*(W/32), C].
+
+Kinds (all have total stride 32, no pooling; tokens are the final feature map flattened row-major over H, W):
+  resnet18_gn    torchvision ResNet-18 with every BatchNorm replaced by GroupNorm(16, C), avgpool and fc removed,
+                 as the dit-policy release (`data4robotics/models/resnet.py`, `features/resnet_gn_nopool.yaml`).
+                 512-wide tokens; params named as torchvision's state_dict so a converter maps keys 1:1.
+  resnet26_film  Octo's ResNet26FILM (`octo/model/components/vit_encoders.py`, ViTResnet with num_layers
+                 (2, 2, 2, 2)): weight-standardised convs, GroupNorm(32), bottleneck units (x4 expansion), FiLM on
+                 a goal embedding after stages 2-4 (paper Sec. 3). 2048-wide tokens; requires `goal_dim`.
+  conv_stem      the "No ResNet" ablation (paper Sec. 5.2: "three small convolutional stem layers [Octo, Xiao et
+                 al. 2021]"): three 3x3/2 WS-conv + GroupNorm(32) + ReLU layers (32, 96, 192 channels) and a
+                 4x4/4 patch embedding to 512 channels; optional FiLM on the goal when `goal_dim` is given.
+
+Images are normalised inside with ImageNet mean/std. `dtype` sets the compute precision: params stay float32
+and are cast where used; norm statistics stay float32 (see `ditjax.nn`).
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ditjax import nn
+
+TOKENIZERS = ("resnet18_gn", "resnet26_film", "conv_stem")
+TOKEN_WIDTH = {"resnet18_gn": 512, "resnet26_film": 2048, "conv_stem": 512}
+STRIDE = 32  # every kind downsamples by 32: 224x224 -> 7x7 = 49 tokens
+
+IMAGENET_MEAN = (0.485, 0.456, 0.406)
+IMAGENET_STD = (0.229, 0.224, 0.225)
+
+_R18_GROUPS = 16          # dit-policy norm_cfg {name: group_norm, num_groups: 16} -> nn.GroupNorm(16, C), eps 1e-5
+_R18_WIDTHS = (64, 128, 256, 512)
+_R18_STRIDES = (1, 2, 2, 2)
+_R18_BLOCKS = (2, 2, 2, 2)
+
+_R26_GROUPS = 32          # flax nn.GroupNorm defaults: 32 groups, epsilon 1e-6
+_R26_EPS = 1e-6
+_R26_WIDTHS = (64, 128, 256, 512)
+_R26_BLOCKS = (2, 2, 2, 2)
+_R26_FILM_STAGES = (2, 3, 4)  # Octo's ViTResnet applies FiLM inside its loop over stages 2..4 only
+
+_STEM_WIDTHS = (32, 96, 192)  # Octo's "small-stem-8" feature widths, 3x3 kernels, stride 2, padding 1
+_STEM_PATCH = 4               # 8x from the stem, 4x from the patch embedding: total stride 32
+
+
+# ----------------------------------------------------------------------------------------------- validation
+
+def _check_kind(kind: str) -> None:
+    if kind not in TOKENIZERS:
+        raise ValueError(f"unknown image tokenizer {kind!r}; expected one of {TOKENIZERS}")
+
+
+def _hw(image_size) -> tuple[int, int]:
+    if isinstance(image_size, (int, np.integer)):
+        image_size = (int(image_size), int(image_size))
+    try:
+        h, w = (int(s) for s in image_size)
+    except (TypeError, ValueError):
+        raise ValueError(f"image_size must be an int or a (height, width) pair, got {image_size!r}") from None
+    return h, w
+
+
+def token_shape(kind: str, image_size) -> tuple[int, int]:
+    """(n_tokens, width) a tokenizer gives for images of `image_size` (int or (H, W)); raises for bad sizes."""
+    _check_kind(kind)
+    h, w = _hw(image_size)
+    for name, s in (("height", h), ("width", w)):
+        if s <= 0 or s % STRIDE:
+            raise ValueError(f"{kind}: image {name} {s} (image_size {(h, w)}) is not allowed; sizes must be "
+                             f"positive multiples of {STRIDE} (e.g. 64, 128, 224), since the tokenizer "
+                             f"downsamples by {STRIDE}. Resize or crop the camera images.")
+    return (h // STRIDE) * (w // STRIDE), TOKEN_WIDTH[kind]
+
+
+def _check_images(kind: str, images) -> None:
+    if images.ndim != 4 or images.shape[-1] != 3:
+        raise ValueError(f"{kind}: images must be uint8 [B, H, W, 3] (NHWC RGB), got shape {tuple(images.shape)}")
+    if images.dtype != jnp.uint8:
+        raise ValueError(f"{kind}: images must be uint8 in [0, 255] (normalisation happens inside the tokenizer), "
+                         f"got dtype {images.dtype}")
+    token_shape(kind, images.shape[1:3])
+
+
+def _check_goal(kind: str, params, goal_BG, batch: int) -> None:
+    film_dim = _film_dim(params)
+    if film_dim is None:
+        if goal_BG is not None:
+            raise ValueError(f"{kind}: got goal_BG but these params have no FiLM layers (built with goal_dim=None); "
+                             f"pass goal_dim to tokenizer_init, or condition on the goal elsewhere")
+        return
+    if goal_BG is None:
+        raise ValueError(f"{kind}: these params are goal-conditioned (FiLM on a {film_dim}-D goal); "
+                         f"pass goal_BG of shape [B, {film_dim}]")
+    if goal_BG.shape != (batch, film_dim):
+        raise ValueError(f"{kind}: goal_BG must have shape [B, G] = {(batch, film_dim)}, got {tuple(goal_BG.shape)}")
+
+
+def _film_dim(params):
+    film = params.get("film")
+    if not film:
+        return None
+    return next(iter(film.values()))["scale"]["w"].shape[0]
+
+
+def _preprocess(images_BHWC, dtype):
+    x = images_BHWC.astype(jnp.float32) / 255.0
+    x = (x - jnp.asarray(IMAGENET_MEAN, jnp.float32)) / jnp.asarray(IMAGENET_STD, jnp.float32)
+    return x.astype(dtype)
+
+
+def _max_pool_3x3_s2(x, padding):
+    """3x3/2 max pool; padded cells are -inf (as torch.nn.MaxPool2d and flax's max_pool)."""
+    if isinstance(padding, int):
+        padding = ((0, 0), (padding, padding), (padding, padding), (0, 0))
+    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max,
+                                 (1, 3, 3, 1), (1, 2, 2, 1), padding)
+
+
+# ----------------------------------------------------------------------------------------------- resnet18_gn
+
+def _basic_block_init(key, c_in: int, c_out: int, stride: int) -> dict:
+    k1, k2, k3 = jax.random.split(key, 3)
+    block = {"conv1": nn.conv_init(k1, 3, c_in, c_out), "bn1": nn.group_norm_init(c_out),
+             "conv2": nn.conv_init(k2, 3, c_out, c_out), "bn2": nn.group_norm_init(c_out)}
+    if stride != 1 or c_in != c_out:  # torchvision: downsample = Sequential(conv1x1(stride), norm)
+        block["downsample"] = {"conv": nn.conv_init(k3, 1, c_in, c_out), "norm": nn.group_norm_init(c_out)}
+    return block
+
+
+def _basic_block(p, x, stride: int):
+    out = nn.conv(p["conv1"], x, stride=stride, padding=1)
+    out = jax.nn.relu(nn.group_norm(p["bn1"], out, groups=_R18_GROUPS))
+    out = nn.group_norm(p["bn2"], nn.conv(p["conv2"], out, padding=1), groups=_R18_GROUPS)
+    if "downsample" in p:
+        x = nn.conv(p["downsample"]["conv"], x, stride=stride, padding=0)
+        x = nn.group_norm(p["downsample"]["norm"], x, groups=_R18_GROUPS)
+    return jax.nn.relu(out + x)
+
+
+def _resnet18_init(key) -> dict:
+    # Kaiming-normal (fan_out) convs and GroupNorm weight 1 / bias 0, as torchvision's ResNet.__init__
+    # (zero_init_residual is off by default, so bn2 also starts at weight 1).
+    k_stem, *k_layers = jax.random.split(key, 1 + len(_R18_WIDTHS))
+    params = {"conv1": nn.conv_init(k_stem, 7, 3, 64), "bn1": nn.group_norm_init(64)}
+    c_in = 64
+    for i, (k, c, s, n) in enumerate(zip(k_layers, _R18_WIDTHS, _R18_STRIDES, _R18_BLOCKS)):
+        keys = jax.random.split(k, n)
+        params[f"layer{i + 1}"] = [_basic_block_init(keys[j], c_in if j == 0 else c, c, s if j == 0 else 1)
+                                   for j in range(n)]
+        c_in = c
+    return params
+
+
+def _resnet18_apply(params, x):
+    x = nn.conv(params["conv1"], x, stride=2, padding=3)
+    x = jax.nn.relu(nn.group_norm(params["bn1"], x, groups=_R18_GROUPS))
+    x = _max_pool_3x3_s2(x, 1)
+    for i, s in enumerate(_R18_STRIDES):
+        for j, block in enumerate(params[f"layer{i + 1}"]):
+            x = _basic_block(block, x, s if j == 0 else 1)
+    return x
+
+
+# ----------------------------------------------------------------------------------------------- resnet26_film
+
+def _gn26(p, x):
+    return nn.group_norm(p, x, groups=_R26_GROUPS, eps=_R26_EPS)
+
+
+def _bottleneck_init(key, c_in: int, width: int, stride: int) -> dict:
+    k1, k2, k3, kp = jax.random.split(key, 4)
+    c_out = 4 * width
+    unit = {"conv1": nn.conv_init(k1, 1, c_in, width, init="lecun"), "gn1": nn.group_norm_init(width),
+            "conv2": nn.conv_init(k2, 3, width, width, init="lecun"), "gn2": nn.group_norm_init(width),
+            "conv3": nn.conv_init(k3, 1, width, c_out, init="lecun"),
+            # Octo zero-initialises the last GroupNorm scale: each unit starts as relu(residual)
+            "gn3": {"scale": jnp.zeros((c_out,), jnp.float32), "bias": jnp.zeros((c_out,), jnp.float32)}}
+    if c_in != c_out or stride != 1:
+        unit["conv_proj"] = nn.conv_init(kp, 1, c_in, c_out, init="lecun")
+        unit["gn_proj"] = nn.group_norm_init(c_out)
+    return unit
+
+
+def _bottleneck(p, x, stride: int):
+    residual = x
+    if "conv_proj" in p:
+        residual = _gn26(p["gn_proj"], nn.ws_conv(p["conv_proj"], x, stride=stride, padding="SAME"))
+    y = jax.nn.relu(_gn26(p["gn1"], nn.ws_conv(p["conv1"], x)))
+    y = jax.nn.relu(_gn26(p["gn2"], nn.ws_conv(p["conv2"], y, stride=stride, padding="SAME")))
+    y = _gn26(p["gn3"], nn.ws_conv(p["conv3"], y))
+    return jax.nn.relu(residual + y)
+
+
+def _resnet26_init(key, goal_dim: int) -> dict:
+    k_root, *k_stages = jax.random.split(key, 1 + len(_R26_WIDTHS))
+    params = {"conv_root": nn.conv_init(k_root, 7, 3, 64, init="lecun"), "gn_root": nn.group_norm_init(64)}
+    c_in = 64
+    for i, (k, width, n) in enumerate(zip(k_stages, _R26_WIDTHS, _R26_BLOCKS)):
+        keys = jax.random.split(k, n)
+        stride = 1 if i == 0 else 2
+        params[f"block{i + 1}"] = [_bottleneck_init(keys[j], c_in if j == 0 else 4 * width, width,
+                                                    stride if j == 0 else 1) for j in range(n)]
+        c_in = 4 * width
+    params["film"] = {f"block{s}": nn.film_init(None, goal_dim, 4 * _R26_WIDTHS[s - 1]) for s in _R26_FILM_STAGES}
+    return params
+
+
+def _resnet26_apply(params, x, goal_BG):
+    x = nn.ws_conv(params["conv_root"], x, stride=2, padding="SAME")
+    x = jax.nn.relu(_gn26(params["gn_root"], x))
+    x = _max_pool_3x3_s2(x, "SAME")
+    for i in range(len(_R26_WIDTHS)):
+        name = f"block{i + 1}"
+        for j, unit in enumerate(params[name]):
+            x = _bottleneck(unit, x, 2 if (i > 0 and j == 0) else 1)
+        if name in params["film"]:
+            x = nn.film(params["film"][name], x, goal_BG)
+    return x
+
+
+# ----------------------------------------------------------------------------------------------- conv_stem
+
+def _conv_stem_init(key, goal_dim: int | None) -> dict:
+    *k_convs, k_embed = jax.random.split(key, len(_STEM_WIDTHS) + 1)
+    params, c_in = {"stem": []}, 3
+    for k, c in zip(k_convs, _STEM_WIDTHS):
+        params["stem"].append({"conv": nn.conv_init(k, 3, c_in, c, init="lecun"), "gn": nn.group_norm_init(c)})
+        c_in = c
+    params["embed"] = nn.conv_init(k_embed, _STEM_PATCH, c_in, TOKEN_WIDTH["conv_stem"], bias=True, init="lecun")
+    if goal_dim is not None:
+        params["film"] = {"embed": nn.film_init(None, goal_dim, TOKEN_WIDTH["conv_stem"])}
+    return params
+
+
+def _conv_stem_apply(params, x, goal_BG):
+    for layer in params["stem"]:
+        x = nn.ws_conv(layer["conv"], x, stride=2, padding=1)
+        x = jax.nn.relu(nn.group_norm(layer["gn"], x, groups=_R26_GROUPS, eps=_R26_EPS))
+    x = nn.conv(params["embed"], x, stride=_STEM_PATCH, padding="VALID")
+    if "film" in params:
+        x = nn.film(params["film"]["embed"], x, goal_BG)
+    return x
+
+
+# ----------------------------------------------------------------------------------------------- public API
+
+def tokenizer_init(key, kind: str, *, image_size, goal_dim: int | None = None) -> dict:
+    """One camera's tokenizer params (float32). `goal_dim` adds FiLM layers; resnet26_film requires it."""
+    token_shape(kind, image_size)  # validates kind and size; the weights themselves do not depend on the size
+    if goal_dim is not None and (not isinstance(goal_dim, (int, np.integer)) or goal_dim <= 0):
+        raise ValueError(f"{kind}: goal_dim must be a positive int or None, got {goal_dim!r}")
+    if kind == "resnet18_gn":
+        if goal_dim is not None:
+            raise ValueError("resnet18_gn has no FiLM layers (the dit-policy release conditions on the goal "
+                             "through a separate token); use goal_dim=None, or kind 'resnet26_film'")
+        return _resnet18_init(key)
+    if kind == "resnet26_film":
+        if goal_dim is None:
+            raise ValueError("resnet26_film is goal-conditioned through FiLM; pass goal_dim (the width of the "
+                             "goal / instruction embedding)")
+        return _resnet26_init(key, int(goal_dim))
+    return _conv_stem_init(key, None if goal_dim is None else int(goal_dim))
+
+
+def tokenizer_apply(params, images_BHWC_uint8, kind: str, *, goal_BG=None, dtype=jnp.float32):
+    """uint8 [B, H, W, 3] images -> tokens [B, (H/32)*(W/32), width] in `dtype`, row-major over (H, W)."""
+    _check_kind(kind)
+    _check_images(kind, images_BHWC_uint8)
+    dtype = jnp.dtype(dtype)
+    if not jnp.issubdtype(dtype, jnp.floating):
+        raise ValueError(f"{kind}: dtype must be a floating type (float32 or bfloat16), got {dtype}")
+    _check_goal(kind, params, goal_BG, images_BHWC_uint8.shape[0])
+    x = _preprocess(images_BHWC_uint8, dtype)
+    if kind == "resnet18_gn":
+        fmap = _resnet18_apply(params, x)
+    elif kind == "resnet26_film":
+        fmap = _resnet26_apply(params, x, goal_BG)
+    else:
+        fmap = _conv_stem_apply(params, x, goal_BG)
+    b, h, w, c = fmap.shape
+    return fmap.reshape(b, h * w, c).astype(dtype)

@@ -1,0 +1,322 @@
+"""Image tokenizers: token shapes, parameter counts, FiLM behaviour, jit/eager and bf16/f32 agreement, errors."""
+
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from ditjax import nn, vision
+
+H, W = 64, 96      # small non-square images: 2 x 3 = 6 tokens, keeps CPU compile and run time low
+B = 2
+GOAL_DIM = 8
+
+# One jitted function shared by every test (kind and dtype are static), so each (kind, dtype, shape) compiles once.
+apply_jit = jax.jit(vision.tokenizer_apply, static_argnums=(2,), static_argnames=("dtype",))
+# Init under jit too: eagerly, every distinct weight shape would compile its own random kernel.
+init_jit = jax.jit(vision.tokenizer_init, static_argnums=(1,), static_argnames=("image_size", "goal_dim"))
+
+
+def _images(seed=0, b=B, h=H, w=W):
+    return jnp.asarray(np.random.default_rng(seed).integers(0, 256, (b, h, w, 3), dtype=np.uint8))
+
+
+def _goal_dim(kind):
+    return GOAL_DIM if kind == "resnet26_film" else None
+
+
+@pytest.fixture(scope="module")
+def params():
+    keys = jax.random.split(jax.random.PRNGKey(0), len(vision.TOKENIZERS))
+    return {kind: init_jit(k, kind, image_size=(H, W), goal_dim=_goal_dim(kind))
+            for k, kind in zip(keys, vision.TOKENIZERS)}
+
+
+@pytest.fixture(scope="module")
+def goal():
+    return jax.random.normal(jax.random.PRNGKey(1), (B, GOAL_DIM))
+
+
+def _goal_for(kind, goal):
+    return goal if kind == "resnet26_film" else None
+
+
+# ----------------------------------------------------------------------------------------------- shapes
+
+def test_token_shape_table():
+    assert vision.token_shape("resnet18_gn", (224, 224)) == (49, 512)
+    assert vision.token_shape("resnet26_film", 224) == (49, 2048)
+    assert vision.token_shape("conv_stem", (224, 224)) == (49, 512)
+    assert vision.token_shape("resnet18_gn", (64, 96)) == (6, 512)
+    assert vision.token_shape("conv_stem", (128, 256)) == (32, 512)
+
+
+@pytest.mark.parametrize("kind", vision.TOKENIZERS)
+def test_apply_shape_matches_token_shape(kind, params, goal):
+    tokens = apply_jit(params[kind], _images(), kind, goal_BG=_goal_for(kind, goal))
+    n, c = vision.token_shape(kind, (H, W))
+    assert tokens.shape == (B, n, c) and tokens.dtype == jnp.float32
+    assert bool(jnp.all(jnp.isfinite(tokens)))
+    # GroupNorm before the last ReLU (or the patch embedding) keeps activations O(1): not collapsed, not exploding
+    assert 0.05 < float(jnp.std(tokens)) < 20.0
+
+
+def test_resnet18_at_224_gives_49_tokens(params):
+    start = time.perf_counter()
+    tokens = apply_jit(params["resnet18_gn"], _images(b=1, h=224, w=224), "resnet18_gn").block_until_ready()
+    assert tokens.shape == (1, 49, 512)
+    assert bool(jnp.all(jnp.isfinite(tokens)))
+    assert time.perf_counter() - start < 20.0
+
+
+def test_resnet18_param_count_and_torchvision_names(params):
+    # torchvision resnet18 has 11,689,512 params; fc is 512 * 1000 + 1000 = 513,000, leaving 11,176,512.
+    # By hand: conv1 7*7*3*64 = 9,408 + bn1 128
+    #   layer1: 4 convs 3*3*64*64 = 147,456 + 4 norms * 128 = 512                      -> 147,968
+    #   layer2: 3*3*64*128 + 3 * 3*3*128*128 = 516,096, downsample 64*128 = 8,192, 5 norms * 256 -> 525,568
+    #   layer3: 3*3*128*256 + 3 * 3*3*256*256 = 2,064,384, ds 32,768, 5 * 512           -> 2,099,712
+    #   layer4: 3*3*256*512 + 3 * 3*3*512*512 = 8,257,536, ds 131,072, 5 * 1024         -> 8,393,728
+    #   total 9,408 + 128 + 147,968 + 525,568 + 2,099,712 + 8,393,728 = 11,176,512.
+    # GroupNorm's affine params have the same count as BatchNorm's (running stats are buffers, not params).
+    p = params["resnet18_gn"]
+    assert nn.count_params(p) == 11_176_512
+    assert sorted(p) == ["bn1", "conv1", "layer1", "layer2", "layer3", "layer4"]
+    assert p["conv1"]["w"].shape == (7, 7, 3, 64) and "b" not in p["conv1"]
+    for i in range(1, 5):
+        blocks = p[f"layer{i}"]
+        assert len(blocks) == 2
+        assert ("downsample" in blocks[0]) == (i > 1) and "downsample" not in blocks[1]
+        assert set(blocks[1]) == {"conv1", "bn1", "conv2", "bn2"}
+    assert p["layer2"][0]["downsample"]["conv"]["w"].shape == (1, 1, 64, 128)
+    assert float(p["layer4"][1]["bn2"]["scale"].min()) == 1.0  # torchvision's zero_init_residual is off
+
+
+def test_other_param_counts(params):
+    # conv_stem: 3*3*3*32 + 3*3*32*96 + 3*3*96*192 + 4*4*192*512 (+512 bias) + GroupNorm affines 2*(32+96+192)
+    assert nn.count_params(params["conv_stem"]) == 864 + 27_648 + 165_888 + 1_572_864 + 512 + 640 == 1_768_416
+    # resnet26_film FiLM: scale and shift projections (G*C + C each) after stages 2, 3, 4 (C = 512, 1024, 2048)
+    film = nn.count_params(params["resnet26_film"]["film"])
+    assert film == 2 * (GOAL_DIM + 1) * (512 + 1024 + 2048)
+    assert nn.count_params(params["resnet26_film"]) - film == 13_946_176
+
+
+# ----------------------------------------------------------------------------------------------- transforms
+
+@pytest.mark.parametrize("kind", vision.TOKENIZERS)
+def test_jit_matches_eager(kind, params, goal):
+    images, g = _images(seed=3), _goal_for(kind, goal)
+    eager = vision.tokenizer_apply(params[kind], images, kind, goal_BG=g)
+    jitted = apply_jit(params[kind], images, kind, goal_BG=g)
+    np.testing.assert_allclose(np.asarray(jitted), np.asarray(eager), rtol=1e-4, atol=1e-4)
+
+
+@pytest.mark.parametrize("kind", vision.TOKENIZERS)
+def test_bf16_close_to_f32(kind, params, goal):
+    images, g = _images(seed=4), _goal_for(kind, goal)
+    ref = apply_jit(params[kind], images, kind, goal_BG=g)
+    low = apply_jit(params[kind], images, kind, goal_BG=g, dtype=jnp.bfloat16)
+    assert low.dtype == jnp.bfloat16
+    rel = float(jnp.linalg.norm(low.astype(jnp.float32) - ref) / jnp.linalg.norm(ref))
+    assert rel < 0.05, f"{kind}: bf16 relative error {rel:.3f}"
+
+
+def test_grad_is_finite_and_reaches_the_stem(params):
+    images = _images(seed=5, b=1, h=64, w=64)
+
+    def loss(p):
+        return jnp.mean(jnp.square(vision.tokenizer_apply(p, images, "resnet18_gn")))
+
+    grads = jax.jit(jax.grad(loss))(params["resnet18_gn"])
+    assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grads))
+    assert float(jnp.abs(grads["conv1"]["w"]).max()) > 0.0
+    assert float(jnp.abs(grads["layer1"][0]["bn1"]["scale"]).max()) > 0.0
+
+
+def test_vmap_over_stacked_params_matches_loop():
+    keys = jax.random.split(jax.random.PRNGKey(7), 2)
+    stack = [init_jit(k, "conv_stem", image_size=(H, W)) for k in keys]
+    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *stack)
+    images = _images(seed=6)
+    batched = jax.jit(jax.vmap(lambda p: vision.tokenizer_apply(p, images, "conv_stem")))(stacked)
+    for i, p in enumerate(stack):
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(apply_jit(p, images, "conv_stem")),
+                                   rtol=1e-5, atol=1e-5)
+    assert float(jnp.abs(batched[0] - batched[1]).max()) > 1e-3  # different seeds, different tokens
+
+
+# ----------------------------------------------------------------------------------------------- FiLM
+
+def _randomise_film(p, key):
+    film = jax.tree_util.tree_map(lambda x: 0.1 * jax.random.normal(key, x.shape), p["film"])
+    return {**p, "film": film}
+
+
+@pytest.mark.parametrize("kind", ["resnet26_film", "conv_stem"])
+def test_film_is_identity_at_init_and_conditions_when_trained(kind, params, goal):
+    if kind == "resnet26_film":
+        p = params[kind]
+    else:  # the fixture's stem plus the FiLM layer tokenizer_init adds for a goal_dim
+        p = {**params[kind], "film": {"embed": nn.film_init(None, GOAL_DIM, 512)}}
+        assert jax.tree_util.tree_structure(p) == jax.tree_util.tree_structure(
+            jax.eval_shape(lambda: vision.tokenizer_init(jax.random.PRNGKey(2), kind, image_size=64, goal_dim=GOAL_DIM)))
+    images, other_goal = _images(seed=8), -2.0 * goal
+    out_a = apply_jit(p, images, kind, goal_BG=goal)
+    out_b = apply_jit(p, images, kind, goal_BG=other_goal)
+    np.testing.assert_array_equal(np.asarray(out_a), np.asarray(out_b))  # zero projections ignore the goal
+    if kind == "conv_stem":  # ... and equal the unconditioned stem with the same weights
+        np.testing.assert_array_equal(np.asarray(out_a), np.asarray(apply_jit(params[kind], images, kind)))
+    q = _randomise_film(p, jax.random.PRNGKey(3))
+    out_qa = apply_jit(q, images, kind, goal_BG=goal)
+    out_qb = apply_jit(q, images, kind, goal_BG=other_goal)
+    scale = float(jnp.abs(out_a).mean())
+    assert float(jnp.abs(out_qa - out_a).mean()) > 1e-2 * scale
+    assert float(jnp.abs(out_qa - out_qb).mean()) > 1e-2 * scale
+
+
+# ----------------------------------------------------------------------------------------------- errors
+
+@pytest.mark.parametrize("size", [200, (224, 100), (0, 64), (-32, 64), (64, 48)])
+def test_bad_image_size_raises(size):
+    bad = size if isinstance(size, int) else [s for s in size if s <= 0 or s % 32][0]
+    with pytest.raises(ValueError, match=rf"{bad}.*multiples of 32"):
+        vision.token_shape("resnet18_gn", size)
+    with pytest.raises(ValueError, match="multiples of 32"):
+        vision.tokenizer_init(jax.random.PRNGKey(0), "conv_stem", image_size=size)
+
+
+def test_unknown_kind_and_malformed_size_raise():
+    with pytest.raises(ValueError, match="unknown image tokenizer 'vit'"):
+        vision.token_shape("vit", 224)
+    with pytest.raises(ValueError, match="image_size must be"):
+        vision.token_shape("resnet18_gn", (224, 224, 3))
+
+
+def test_bad_images_raise(params):
+    p = params["resnet18_gn"]
+    with pytest.raises(ValueError, match="must be uint8"):
+        vision.tokenizer_apply(p, jnp.zeros((1, 64, 64, 3), jnp.float32), "resnet18_gn")
+    with pytest.raises(ValueError, match=r"\[B, H, W, 3\]"):
+        vision.tokenizer_apply(p, jnp.zeros((1, 64, 64, 4), jnp.uint8), "resnet18_gn")
+    with pytest.raises(ValueError, match=r"\[B, H, W, 3\]"):
+        vision.tokenizer_apply(p, jnp.zeros((64, 64, 3), jnp.uint8), "resnet18_gn")
+    with pytest.raises(ValueError, match="80.*multiples of 32"):
+        vision.tokenizer_apply(p, jnp.zeros((1, 80, 64, 3), jnp.uint8), "resnet18_gn")
+    with pytest.raises(ValueError, match="floating"):
+        vision.tokenizer_apply(p, jnp.zeros((1, 64, 64, 3), jnp.uint8), "resnet18_gn", dtype=jnp.int32)
+
+
+def test_goal_errors(params, goal):
+    key = jax.random.PRNGKey(0)
+    with pytest.raises(ValueError, match="pass goal_dim"):
+        vision.tokenizer_init(key, "resnet26_film", image_size=64)
+    with pytest.raises(ValueError, match="resnet18_gn has no FiLM"):
+        vision.tokenizer_init(key, "resnet18_gn", image_size=64, goal_dim=8)
+    images = _images(h=64, w=64)
+    with pytest.raises(ValueError, match=rf"pass goal_BG of shape \[B, {GOAL_DIM}\]"):
+        vision.tokenizer_apply(params["resnet26_film"], images, "resnet26_film")
+    with pytest.raises(ValueError, match="goal_BG must have shape"):
+        vision.tokenizer_apply(params["resnet26_film"], images, "resnet26_film", goal_BG=goal[:, :3])
+    with pytest.raises(ValueError, match="no FiLM layers"):
+        vision.tokenizer_apply(params["resnet18_gn"], images, "resnet18_gn", goal_BG=goal)
+
+
+# ----------------------------------------------------------------------------------------------- PyTorch parity
+
+def _torch_resnet18_gn(torch):
+    """torchvision's resnet18 layout (BasicBlock, [2, 2, 2, 2]) with norm_layer = GroupNorm(16, C), no avgpool/fc,
+    as dit-policy builds it; written out here because torchvision is not installable next to the CPU torch."""
+    tnn = torch.nn
+
+    def norm(c):
+        return tnn.GroupNorm(16, c)
+
+    class BasicBlock(tnn.Module):
+        def __init__(self, c_in, c_out, stride):
+            super().__init__()
+            self.conv1 = tnn.Conv2d(c_in, c_out, 3, stride, 1, bias=False)
+            self.bn1 = norm(c_out)
+            self.conv2 = tnn.Conv2d(c_out, c_out, 3, 1, 1, bias=False)
+            self.bn2 = norm(c_out)
+            self.downsample = None
+            if stride != 1 or c_in != c_out:
+                self.downsample = tnn.Sequential(tnn.Conv2d(c_in, c_out, 1, stride, bias=False), norm(c_out))
+
+        def forward(self, x):
+            out = torch.relu(self.bn1(self.conv1(x)))
+            out = self.bn2(self.conv2(out))
+            return torch.relu(out + (x if self.downsample is None else self.downsample(x)))
+
+    class ResNet18(tnn.Module):
+        def __init__(self):
+            super().__init__()
+            self.conv1 = tnn.Conv2d(3, 64, 7, 2, 3, bias=False)
+            self.bn1 = norm(64)
+            self.maxpool = tnn.MaxPool2d(3, 2, 1)
+            chans = [64, 64, 128, 256, 512]
+            for i in range(4):
+                stride = 1 if i == 0 else 2
+                setattr(self, f"layer{i + 1}", tnn.Sequential(BasicBlock(chans[i], chans[i + 1], stride),
+                                                              BasicBlock(chans[i + 1], chans[i + 1], 1)))
+
+        def forward(self, x):  # dit-policy ResNet.forward with avg_pool=False: [B, 512, h, w] -> [B, h*w, 512]
+            x = self.maxpool(torch.relu(self.bn1(self.conv1(x))))
+            x = self.layer4(self.layer3(self.layer2(self.layer1(x))))
+            return x.reshape(x.shape[0], 512, -1).transpose(1, 2)
+
+    return ResNet18()
+
+
+def _torch_key_to_path(key):
+    """torchvision state_dict key -> our params path: 'layer2.0.downsample.1.weight' -> layer2/0/downsample/norm/scale."""
+    parts = key.split(".")
+    path = []
+    for i, part in enumerate(parts):
+        if part.isdigit() and parts[i - 1] == "downsample":
+            path.append({"0": "conv", "1": "norm"}[part])
+        elif part.isdigit():
+            path.append(int(part))
+        else:
+            path.append(part)
+    leaf = path.pop()
+    is_conv = path[-1] in ("conv1", "conv2", "conv") and leaf == "weight"
+    path.append("w" if is_conv else {"weight": "scale", "bias": "bias"}[leaf])
+    return path, is_conv
+
+
+def test_resnet18_matches_pytorch_groupnorm_resnet():
+    torch = pytest.importorskip("torch", reason="PyTorch not installed (use /work/venv-torch for the parity check)")
+    torch.manual_seed(0)
+    model = _torch_resnet18_gn(torch).eval()
+    with torch.no_grad():  # non-trivial norm affines, so a swapped scale/bias would show
+        for m in model.modules():
+            if isinstance(m, torch.nn.GroupNorm):
+                m.weight.uniform_(0.5, 1.5)
+                m.bias.uniform_(-0.2, 0.2)
+    state = model.state_dict()
+
+    params = init_jit(jax.random.PRNGKey(0), "resnet18_gn", image_size=(H, W))
+    leaves = {}
+    for key, value in state.items():  # every torch key maps to exactly one of our leaves
+        path, is_conv = _torch_key_to_path(key)
+        array = value.numpy().transpose(2, 3, 1, 0) if is_conv else value.numpy()  # OIHW -> HWIO
+        node = params
+        for part in path[:-1]:
+            node = node[part]
+        assert node[path[-1]].shape == array.shape, key
+        node[path[-1]] = jnp.asarray(array)
+        leaves[tuple(path)] = key
+    assert len(leaves) == len(jax.tree_util.tree_leaves(params)) == len(state)
+
+    images = _images(seed=9)
+    mean = torch.tensor(vision.IMAGENET_MEAN).view(1, 3, 1, 1)
+    std = torch.tensor(vision.IMAGENET_STD).view(1, 3, 1, 1)
+    x = (torch.from_numpy(np.array(images)).permute(0, 3, 1, 2).float() / 255.0 - mean) / std
+    with torch.no_grad():
+        want = model(x).numpy()
+    got = np.asarray(apply_jit(params, images, "resnet18_gn"))
+    assert got.shape == want.shape == (B, 6, 512)
+    err = float(np.abs(got - want).max())
+    print(f"resnet18_gn vs PyTorch: max abs error {err:.2e} (output std {want.std():.3f})")
+    assert err < 1e-3 * max(1.0, float(np.abs(want).max()))
