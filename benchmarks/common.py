@@ -1,0 +1,108 @@
+"""Shared helpers for the GPU benchmarks: timing, the card's matrix rate, the reference import, table output."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import time
+import types
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+RELEASE = dict(cameras=("cam_high", "cam_low", "cam_right_wrist"), image_size=(224, 224), proprio_dim=14,
+               action_dim=14, chunk=100)
+
+
+def time_calls(fn, n: int, warmup: int = 3, sync=None) -> np.ndarray:
+    """Wall time (s) of each of `n` calls of `fn()` after `warmup` calls; `sync(out)` blocks on the result."""
+    for _ in range(warmup):
+        out = fn()
+        if sync:
+            sync(out)
+    times = []
+    for _ in range(n):
+        t0 = time.perf_counter()
+        out = fn()
+        if sync:
+            sync(out)
+        times.append(time.perf_counter() - t0)
+    return np.asarray(times)
+
+
+def jax_bf16_matmul_tflops(n: int = 8192, iters: int = 20) -> float:
+    """Measured dense bf16 matmul rate of the current device (TFLOP/s), the denominator of MFU."""
+    import jax
+    import jax.numpy as jnp
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.bfloat16)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.bfloat16)
+    f = jax.jit(lambda x, y: x @ y)
+    t = time_calls(lambda: f(a, b), iters, warmup=3, sync=lambda o: o.block_until_ready())
+    return 2 * n ** 3 / float(np.median(t)) / 1e12
+
+
+def stub_reference_imports() -> None:
+    """The reference imports r3m (unused by the ResNet-GN path) and wandb/hydra in trainers; stub them."""
+    for name in ("r3m", "wandb", "hydra"):
+        if name not in sys.modules:
+            mod = types.ModuleType(name)
+            mod.load_r3m = lambda *a, **k: None
+            sys.modules[name] = mod
+
+
+def build_reference_agent(ref_path: str, cfg_kwargs: dict | None = None):
+    """The reference DiffusionTransformerAgent (dit-policy release config), built from its own code."""
+    sys.path.insert(0, str(ref_path))
+    stub_reference_imports()
+    from data4robotics.models.diffusion import DiffusionTransformerAgent
+    from data4robotics.models.resnet import ResNet
+    kw = dict(size=18, weights=None, restore_path="", avg_pool=False, conv_repeat=0,
+              norm_cfg=dict(name="group_norm", num_groups=16))
+    features = ResNet(**kw)
+    agent_kw = dict(features=features, odim=14, n_cams=3, use_obs="add_token", ac_dim=14, ac_chunk=100,
+                    train_diffusion_steps=100, eval_diffusion_steps=10, dropout=0.1,
+                    noise_net_kwargs=dict(time_dim=256, hidden_dim=512, num_blocks=6, dim_feedforward=2048,
+                                          dropout=0.1, nhead=8, activation="gelu"))
+    agent_kw.update(cfg_kwargs or {})
+    return DiffusionTransformerAgent(**agent_kw)
+
+
+def run_isolated(script: Path, args: list[str], timeout: int = 900) -> dict:
+    """Run one benchmark case in a fresh process (clean peak-memory counters); returns its RESULT json."""
+    proc = subprocess.run([sys.executable, str(script)] + args, capture_output=True, text=True, timeout=timeout,
+                          env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
+    if proc.returncode != 0 or not lines:
+        return {"error": (proc.stderr or proc.stdout)[-1500:], "args": args}
+    return json.loads(lines[-1][len("RESULT "):])
+
+
+def emit(result: dict) -> None:
+    print("RESULT " + json.dumps(result), flush=True)
+
+
+def markdown_table(rows: list[dict], cols: list[tuple[str, str]]) -> str:
+    head = "| " + " | ".join(c[1] for c in cols) + " |"
+    sep = "| " + " | ".join("---" for _ in cols) + " |"
+    body = []
+    for r in rows:
+        cells = []
+        for key, _ in cols:
+            v = r.get(key, "")
+            cells.append(f"{v:.4g}" if isinstance(v, float) else str(v))
+        body.append("| " + " | ".join(cells) + " |")
+    return "\n".join([head, sep] + body)
+
+
+def device_name() -> str:
+    try:
+        import jax
+        return jax.devices()[0].device_kind
+    except Exception:  # pragma: no cover - informative only
+        return "unknown"
