@@ -124,11 +124,14 @@ class ArmKinematics:
             rot = rot @ _quat_to_mat(jnp.array(self.body_quat[i])) @ _axis_angle_mat(jnp.array(self.axes[i]), q_6[i])
         return pos + rot @ jnp.array(self.ee_pos), rot
 
-    def ik(self, q_init_6, target_pos, target_rot, *, iters=12, damping=0.02, rot_weight=0.3):
+    def ik(self, q_init_6, target_pos, target_rot, *, iters=10, damping=0.01, rot_weight=0.3,
+           roll_weight=0.005):
         """Damped least squares on position + orientation error, warm-started at `q_init_6`.
 
-        Orientation error is weighted by `rot_weight` (metres per radian) so position dominates
-        when a target is slightly out of reach. Joint limits are enforced by clipping each step.
+        Orientation error is weighted by `rot_weight` (metres per radian). The wrist is
+        roll-pitch-roll: where wrist_angle passes 0 the two rolls become one, and DLS would drift
+        along their difference; a weak pull of forearm_roll towards 0 (`roll_weight`) fixes that
+        free direction. Joint limits are enforced by clipping each step.
         """
         lo, hi = jnp.array(self.lower), jnp.array(self.upper)
 
@@ -136,17 +139,32 @@ class ArmKinematics:
             pos, rot = self.fk(q)
             # 0.5 * sum_i R_i x R*_i is the small-angle rotation taking R to R*.
             rot_err = 0.5 * jnp.sum(jnp.cross(rot.T, target_rot.T), axis=0)
-            return jnp.concatenate([target_pos - pos, rot_weight * rot_err])
+            return jnp.concatenate([target_pos - pos, rot_weight * rot_err, -roll_weight * q[3:4]])
 
         def body(q, _):
             r = residual(q)
             jac = -jax.jacfwd(residual)(q)          # d(model output)/dq
-            jjt = jac @ jac.T + damping ** 2 * jnp.eye(6)
-            dq = jac.T @ jnp.linalg.solve(jjt, r)
-            return jnp.clip(q + dq, lo, hi), None
+            dq = jnp.linalg.solve(jac.T @ jac + damping ** 2 * jnp.eye(6), jac.T @ r)
+            return jnp.clip(_fold_wrist(q + dq), lo, hi), None
 
         q, _ = jax.lax.scan(body, q_init_6, None, length=iters)
         return q
+
+
+def _wrap(a):
+    return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
+
+
+def _fold_wrist(q):
+    """The forearm_roll / wrist_angle / wrist_rotate wrist is roll-pitch-roll, so (a, b, c) and
+    (a - pi, -b, c + pi) are the same pose. Should forearm_roll ever come near its +-pi limit
+    (where orientation control is stuck against the limits), the equivalent branch is taken."""
+    a, b, c = q[3], q[4], q[5]
+    flip = jnp.abs(a) > 0.9 * jnp.pi
+    a2 = jnp.where(flip, _wrap(a - jnp.sign(a) * jnp.pi), a)
+    b2 = jnp.where(flip, -b, b)
+    c2 = jnp.where(flip, _wrap(c + jnp.sign(a) * jnp.pi), c)
+    return q.at[3].set(a2).at[4].set(b2).at[5].set(c2)
 
 
 def mat_from_euler_zyx(yaw, pitch, roll=0.0):

@@ -22,12 +22,12 @@
   <contact>
     <pair geom1="red_peg" geom2="table" friction="1 1 0.005 0.0001 0.0001"/>
     <pair geom1="socket-1" geom2="table" friction="1 1 0.005 0.0001 0.0001"/>
-    <pair geom1="red_peg" geom2="right/left_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
-    <pair geom1="red_peg" geom2="right/right_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
-    <pair geom1="socket-3" geom2="left/left_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
-    <pair geom1="socket-4" geom2="left/left_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
-    <pair geom1="socket-3" geom2="left/right_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
-    <pair geom1="socket-4" geom2="left/right_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="red_peg" geom2="right/left_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="red_peg" geom2="right/right_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="socket-3" geom2="left/left_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="socket-4" geom2="left/left_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="socket-3" geom2="left/right_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="socket-4" geom2="left/right_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
     <pair geom1="red_peg" geom2="socket-1" friction="0.3 0.3 0.005 0.0001 0.0001"/>
     <pair geom1="red_peg" geom2="socket-2" friction="0.3 0.3 0.005 0.0001 0.0001"/>
     <pair geom1="red_peg" geom2="socket-3" friction="0.3 0.3 0.005 0.0001 0.0001"/>

@@ -153,15 +153,15 @@
     <position name="left/forearm_roll" joint="left/forearm_roll" kp="100" kv="3" ctrlrange="-3.14158 3.14158" forcerange="-100 100"/>
     <position name="left/wrist_angle" joint="left/wrist_angle" kp="100" kv="3" ctrlrange="-1.8675 2.23402" forcerange="-50 50"/>
     <position name="left/wrist_rotate" joint="left/wrist_rotate" kp="50" kv="1.5" ctrlrange="-3.14158 3.14158" forcerange="-50 50"/>
-    <position name="left/left_finger" joint="left/left_finger" kp="300" kv="6" ctrlrange="0.01844 0.058" forcerange="-20 20"/>
-    <position name="left/right_finger" joint="left/right_finger" kp="300" kv="6" ctrlrange="-0.058 -0.01844" forcerange="-20 20"/>
+    <position name="left/left_finger" joint="left/left_finger" kp="600" kv="10" ctrlrange="0.01844 0.058" forcerange="-20 20"/>
+    <position name="left/right_finger" joint="left/right_finger" kp="600" kv="10" ctrlrange="-0.058 -0.01844" forcerange="-20 20"/>
     <position name="right/waist" joint="right/waist" kp="800" kv="25" ctrlrange="-3.14158 3.14158" forcerange="-150 150"/>
     <position name="right/shoulder" joint="right/shoulder" kp="1600" kv="45" ctrlrange="-1.85005 1.25664" forcerange="-300 300"/>
     <position name="right/elbow" joint="right/elbow" kp="800" kv="20" ctrlrange="-1.76278 1.6057" forcerange="-100 100"/>
     <position name="right/forearm_roll" joint="right/forearm_roll" kp="100" kv="3" ctrlrange="-3.14158 3.14158" forcerange="-100 100"/>
     <position name="right/wrist_angle" joint="right/wrist_angle" kp="100" kv="3" ctrlrange="-1.8675 2.23402" forcerange="-50 50"/>
     <position name="right/wrist_rotate" joint="right/wrist_rotate" kp="50" kv="1.5" ctrlrange="-3.14158 3.14158" forcerange="-50 50"/>
-    <position name="right/left_finger" joint="right/left_finger" kp="300" kv="6" ctrlrange="0.01844 0.058" forcerange="-20 20"/>
-    <position name="right/right_finger" joint="right/right_finger" kp="300" kv="6" ctrlrange="-0.058 -0.01844" forcerange="-20 20"/>
+    <position name="right/left_finger" joint="right/left_finger" kp="600" kv="10" ctrlrange="0.01844 0.058" forcerange="-20 20"/>
+    <position name="right/right_finger" joint="right/right_finger" kp="600" kv="10" ctrlrange="-0.058 -0.01844" forcerange="-20 20"/>
   </actuator>
 </mujoco>

@@ -10,9 +10,9 @@
   <!-- The only contacts in the scene: cube vs the four finger pads and vs the table. -->
   <contact>
     <pair geom1="red_box" geom2="table" friction="1 1 0.005 0.0001 0.0001"/>
-    <pair geom1="red_box" geom2="left/left_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
-    <pair geom1="red_box" geom2="left/right_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
-    <pair geom1="red_box" geom2="right/left_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
-    <pair geom1="red_box" geom2="right/right_pad" friction="1 1 0.005 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="red_box" geom2="left/left_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="red_box" geom2="left/right_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="red_box" geom2="right/left_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
+    <pair geom1="red_box" geom2="right/right_pad" condim="4" friction="1 1 0.01 0.0001 0.0001" solref="0.01 1"/>
   </contact>
 </mujoco>
