@@ -48,12 +48,23 @@ def jax_bf16_matmul_tflops(n: int = 8192, iters: int = 20) -> float:
 
 
 def stub_reference_imports() -> None:
-    """The reference imports r3m (unused by the ResNet-GN path) and wandb/hydra in trainers; stub them."""
+    """Stub what the reference imports but the ResNet-GN DiT path never uses: r3m, timm (ViT), wandb, hydra."""
+    import importlib.util
     for name in ("r3m", "wandb", "hydra"):
-        if name not in sys.modules:
+        if name not in sys.modules and importlib.util.find_spec(name) is None:
             mod = types.ModuleType(name)
             mod.load_r3m = lambda *a, **k: None
             sys.modules[name] = mod
+    if "timm" not in sys.modules and importlib.util.find_spec("timm") is None:
+        import torch
+        vt = types.ModuleType("timm.models.vision_transformer")
+        vt.VisionTransformer = type("VisionTransformer", (torch.nn.Module,), {})
+        vt.resize_pos_embed = lambda *a, **k: None
+        models = types.ModuleType("timm.models")
+        models.vision_transformer = vt
+        timm = types.ModuleType("timm")
+        timm.models = models
+        sys.modules.update({"timm": timm, "timm.models": models, "timm.models.vision_transformer": vt})
 
 
 def build_reference_agent(ref_path: str, cfg_kwargs: dict | None = None):

@@ -71,10 +71,13 @@ def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
 
 
 def init_state(policy, cfg: TrainConfig, key) -> TrainState:
-    params = policy.init(key)
-    opt_state = make_optimizer(cfg).init(params)
-    ema = jax.tree_util.tree_map(jnp.copy, params) if cfg.ema > 0 else None
-    return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt_state, ema=ema)
+    """Fresh params, optimiser state and EMA, built in one compiled program (eager init compiles per shape)."""
+    def build(key):
+        params = policy.init(key)
+        ema = jax.tree_util.tree_map(jnp.copy, params) if cfg.ema > 0 else None
+        return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=make_optimizer(cfg).init(params),
+                          ema=ema)
+    return jax.jit(build)(key)
 
 
 def make_train_step(policy, cfg: TrainConfig, key) -> Callable:
