@@ -60,8 +60,8 @@ def import_reference(path: str):
 
     r3m.load_r3m = load_r3m
     sys.modules.setdefault("r3m", r3m)
-    for name in ("wandb", "hydra"):
-        sys.modules.setdefault(name, types.ModuleType(name))
+    # The model modules import neither wandb nor hydra (only the trainers do), and stubs without a __spec__
+    # would break diffusers' own optional-package probing, so none are installed here.
     diffusion = importlib.import_module("data4robotics.models.diffusion")
     resnet = importlib.import_module("data4robotics.models.resnet")
     return diffusion, resnet
@@ -139,10 +139,13 @@ def run_parity(reference: str, *, device: str = "cpu", config: str = "release", 
     t0 = time.perf_counter()
     params = convert.from_dit_policy(sd, cfg)
     convert_s = time.perf_counter() - t0
-    back = convert.to_dit_policy(params, cfg)
+    back = convert.to_dit_policy(params, cfg, buffers_from=sd)
     rt_keys = sorted(set(back) ^ set(sd))
     rt_diff = {k: float(np.max(np.abs(back[k].astype(np.float64) - sd[k]))) for k in sd if k in back
                and (back[k].shape != sd[k].shape or not np.array_equal(back[k], sd[k]))}
+    regenerated = convert.to_dit_policy(params, cfg)   # buffers recomputed instead of copied
+    buffer_diff = {k: float(np.max(np.abs(regenerated[k].astype(np.float64) - sd[k])))
+                   for k in (convert.PE_KEY, convert.TIME_W_KEY)}
 
     # Inputs shared by both sides.
     rng = np.random.default_rng(seed)
@@ -213,7 +216,8 @@ def run_parity(reference: str, *, device: str = "cpu", config: str = "release", 
             "n_keys": len(sd), "perturbed": len(changed), "convert_s": convert_s,
             "ref_sample_s": ref_sample_s, "jax_sample_s": jax_sample_s}
     ok = (eps_row["rel"] <= EPS_RTOL and act_row["max_abs"] <= ACTIONS_ATOL and not rt_keys and not rt_diff)
-    return {"rows": rows, "round_trip": {"key_set_diff": rt_keys, "value_diff": rt_diff}, "meta": meta, "ok": ok}
+    return {"rows": rows, "round_trip": {"key_set_diff": rt_keys, "value_diff": rt_diff},
+            "regenerated_buffers_max_abs": buffer_diff, "meta": meta, "ok": ok}
 
 
 def markdown(result: dict) -> str:
@@ -230,7 +234,9 @@ def markdown(result: dict) -> str:
     rt = result["round_trip"]
     rt_text = "exact for every key" if not rt["key_set_diff"] and not rt["value_diff"] else \
         f"NOT exact: key-set difference {rt['key_set_diff']}, differing values {rt['value_diff']}"
-    lines += ["", f"Round trip `to_dit_policy(from_dit_policy(sd)) == sd`: {rt_text}.",
+    buf = ", ".join(f"`{k}` {v:.3g}" for k, v in result["regenerated_buffers_max_abs"].items())
+    lines += ["", f"Round trip `to_dit_policy(from_dit_policy(sd), buffers_from=sd) == sd`: {rt_text}. "
+              f"Buffers regenerated without `buffers_from`, max abs difference from torch's: {buf}.",
               f"Tolerances: noise prediction relative error <= {EPS_RTOL:g}, DDIM actions max abs error <= "
               f"{ACTIONS_ATOL:g}: **{'PASS' if result['ok'] else 'FAIL'}**.", ""]
     return "\n".join(lines)

@@ -10,7 +10,7 @@ The reference model is `DiffusionTransformerAgent` as configured by `experiments
 HWIO; the packed `in_proj_weight` [3d, d] / `in_proj_bias` [3d] -> separate q, k, v; the sequence-first
 `dec_pos` [chunk, 1, d] -> [chunk, d]. The two buffers `noise_net.enc_pos.pe` (the fixed sinusoidal table added
 to encoder queries and keys) and `noise_net.time_net.w` (frozen time frequencies) are not params here: they are
-checked against what `ditjax.dit` recomputes and regenerated on export.
+checked against what `ditjax.dit` recomputes and regenerated on export (or copied, see `to_dit_policy`).
 """
 
 from __future__ import annotations
@@ -244,19 +244,27 @@ def reference_shapes(cfg) -> dict[str, tuple[int, ...]]:
 # ----------------------------------------------------------------------------------------------- buffers
 
 def reference_pe(max_len: int, d: int) -> np.ndarray:
-    """The reference's `_PositionalEncoding.pe` [max_len, 1, d], computed in float32 in its order of operations."""
+    """The reference's `_PositionalEncoding.pe` [max_len, 1, d] (float32).
+
+    torch forms the arguments position * div_term in float32, then takes float32 sin/cos whose last bits depend
+    on torch's vector kernels (and so on the CPU). We form the same float32 arguments and round the exact sin/cos
+    to float32: within about one float32 ulp of any torch build, and the same on every machine.
+    """
     position = np.arange(max_len, dtype=np.float32)[:, None]
-    div_term = np.exp(np.arange(0, d, 2, dtype=np.float32) * np.float32(-(math.log(10000.0) / d)))
+    exponent = np.arange(0, d, 2, dtype=np.float32) * np.float32(-(math.log(10000.0) / d))
+    div_term = np.exp(exponent.astype(np.float64)).astype(np.float32)
+    arg = (position * div_term).astype(np.float64)
     pe = np.zeros((max_len, d), np.float32)
-    pe[:, 0::2] = np.sin(position * div_term)
-    pe[:, 1::2] = np.cos(position * div_term)
+    pe[:, 0::2] = np.sin(arg)
+    pe[:, 1::2] = np.cos(arg)
     return pe[:, None, :]
 
 
 def reference_time_w(time_dim: int) -> np.ndarray:
-    """The reference's frozen `_TimeNetwork.w` [time_dim / 2] (exp(-i ln(10000) / (half - 1)), float32)."""
+    """The reference's frozen `_TimeNetwork.w` [time_dim / 2]: exp(-i ln(10000) / (half - 1)) in float32."""
     half = time_dim // 2
-    return np.exp(np.arange(half, dtype=np.float32) * np.float32(-(math.log(10000.0) / (half - 1))))
+    arg = np.arange(half, dtype=np.float32) * np.float32(-(math.log(10000.0) / (half - 1)))
+    return np.exp(arg.astype(np.float64)).astype(np.float32)
 
 
 def _check_buffers(sd, cfg, n_tokens: int) -> None:
@@ -268,7 +276,7 @@ def _check_buffers(sd, cfg, n_tokens: int) -> None:
     # implementation. ditjax.dit recomputes the table, so a table that is not the standard one cannot be honoured.
     want = reference_pe(n_tokens, cfg.d_model)
     err = float(np.max(np.abs(pe[:n_tokens] - want)))
-    if err > 1e-5:
+    if err > 1e-4:   # torch builds differ from `want` by ~1e-5 here (float32 exp/sin last bits x position)
         raise ConversionError(f"{PE_KEY}: the checkpoint's positional table differs from the standard sinusoidal "
                               f"one by up to {err:.3g}; ditjax recomputes it, so this checkpoint cannot be "
                               f"converted faithfully", mismatched=(PE_KEY,))
@@ -362,8 +370,7 @@ def from_dit_policy(path_or_state_dict: Any, cfg) -> dict:
     sd = load_reference_state(path_or_state_dict)
     expected = reference_shapes(cfg)
     _validate(sd, cfg, expected)
-    from ditjax.policy import obs_tokens_shape
-    _check_buffers(sd, cfg, obs_tokens_shape(cfg)[0])
+    _check_buffers(sd, cfg, _n_obs_tokens(cfg))
     leaves = {}
     for r in rules:
         x = np.asarray(sd[r.ref])
@@ -375,8 +382,15 @@ def from_dit_policy(path_or_state_dict: Any, cfg) -> dict:
     return jax.tree_util.tree_map(jax.numpy.asarray, _unflatten(_template(cfg), leaves))
 
 
-def to_dit_policy(params, cfg) -> dict[str, np.ndarray]:
-    """ditjax params -> the reference's state dict (float32 numpy), ready for `agent.load_state_dict`."""
+def to_dit_policy(params, cfg, *, buffers_from=None) -> dict[str, np.ndarray]:
+    """ditjax params -> the reference's state dict (float32 numpy), ready for `agent.load_state_dict`.
+
+    The two fixed buffers are regenerated (`reference_pe`, `reference_time_w`), which agrees with torch's own
+    float32 tables to about 1e-5 in the rows an encoder uses and 3e-4 over all 5000 (torch's float32 sin/cos/exp
+    last bits vary with its build and CPU, times positions up to 5000). Pass
+    `buffers_from` (the original reference state dict or checkpoint path) to copy them verbatim instead, so that
+    `to_dit_policy(from_dit_policy(sd, cfg), cfg, buffers_from=sd) == sd` exactly.
+    """
     rules = _rules(cfg)
     tree = _template(cfg)
     got, want = _leaves(params), _leaves(tree)
@@ -394,4 +408,18 @@ def to_dit_policy(params, cfg) -> dict[str, np.ndarray]:
            for r in rules}
     out[PE_KEY] = reference_pe(PE_MAX_LEN, cfg.d_model)
     out[TIME_W_KEY] = reference_time_w(cfg.time_dim)
+    if buffers_from is not None:
+        src = load_reference_state(buffers_from)
+        for key in (PE_KEY, TIME_W_KEY):
+            if key not in src:
+                raise ConversionError(f"buffers_from has no {key}; pass the reference state dict the params "
+                                      f"came from", missing=(key,))
+        _check_buffers(src, cfg, _n_obs_tokens(cfg))
+        out[PE_KEY] = np.array(src[PE_KEY], np.float32)
+        out[TIME_W_KEY] = np.array(src[TIME_W_KEY], np.float32)
     return out
+
+
+def _n_obs_tokens(cfg) -> int:
+    from ditjax.policy import obs_tokens_shape
+    return obs_tokens_shape(cfg)[0]

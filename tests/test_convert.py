@@ -183,11 +183,38 @@ def test_converted_noise_net_matches_numpy_reference(small_sd, small_params):
     tokens = rng.standard_normal((2, n_tokens, SMALL.d_model)).astype(np.float32)
     noisy = rng.standard_normal((2, SMALL.chunk, SMALL.action_dim)).astype(np.float32)
     t = np.array([99, 7])
-    enc = dit.encode(params, jnp.asarray(tokens), SMALL)
-    got = np.asarray(dit.decode(params, jnp.asarray(noisy), jnp.asarray(t, jnp.int32), enc, SMALL))
+    eps_fn = jax.jit(lambda p, x, a, s: dit.decode(p, a, s, dit.encode(p, x, SMALL), SMALL))
+    got = np.asarray(eps_fn(params, jnp.asarray(tokens), jnp.asarray(noisy), jnp.asarray(t, jnp.int32)))
     want = _np_reference_eps(sd, SMALL, tokens.astype(np.float64), noisy.astype(np.float64), t.astype(np.float64))
     assert np.abs(want).max() > 0.1   # a non-trivial output, so the comparison means something
     np.testing.assert_allclose(got, want, rtol=0, atol=1e-4 * np.abs(want).max())
+
+
+def test_buffers_copied_verbatim_with_buffers_from(small_sd, small_params):
+    """torch's float32 sin/cos differ in the last bits; buffers_from makes the round trip exact for them too."""
+    sd = dict(small_sd)
+    sd[convert.PE_KEY] = np.nextafter(sd[convert.PE_KEY], np.float32(2))   # one ulp off, as a torch build may be
+    params = convert.from_dit_policy(sd, SMALL)
+    back = convert.to_dit_policy(params, SMALL, buffers_from=sd)
+    assert set(back) == set(sd) and all(np.array_equal(back[k], v) for k, v in sd.items())
+    regenerated = convert.to_dit_policy(params, SMALL)
+    assert not np.array_equal(regenerated[convert.PE_KEY], sd[convert.PE_KEY])
+    np.testing.assert_allclose(regenerated[convert.PE_KEY], sd[convert.PE_KEY], atol=1e-6)
+
+
+def test_reference_buffers_are_the_float32_rounding_of_exact_values():
+    d, n = 64, 5000
+    pos = np.arange(n, dtype=np.float32)[:, None]
+    # The reference's order: float32 exponent, exp, float32 argument position * div_term; then sin/cos.
+    exponent = np.arange(0, d, 2, dtype=np.float32) * np.float32(-(math.log(10000.0) / d))
+    div = np.exp(exponent.astype(np.float64)).astype(np.float32)
+    np.testing.assert_allclose(div, np.exp(np.arange(0, d, 2) * -(math.log(10000.0) / d)), rtol=1e-6)
+    pe = convert.reference_pe(n, d)[:, 0]
+    arg = (pos * div).astype(np.float64)   # torch forms the argument in float32
+    np.testing.assert_array_equal(pe[:, 0::2], np.sin(arg).astype(np.float32))
+    np.testing.assert_array_equal(pe[:, 1::2], np.cos(arg).astype(np.float32))
+    w = convert.reference_time_w(32)
+    np.testing.assert_allclose(w, np.exp(-np.arange(16) * math.log(10000.0) / 15), rtol=1e-6)
 
 
 def test_buffers_match_what_dit_recomputes():
@@ -280,12 +307,10 @@ def test_release_keys_match_the_reference_model():
     got = convert.reference_shapes(RELEASE)
     assert sorted(set(want) - set(got)) == [] and sorted(set(got) - set(want)) == []
     assert {k: got[k] for k in want if got[k] != want[k]} == {}
-    # The buffers the converter regenerates on export are bit-identical to torch's.
-    import hashlib
-    for key, array in ((convert.PE_KEY, convert.reference_pe(convert.PE_MAX_LEN, 512)),
-                       (convert.TIME_W_KEY, convert.reference_time_w(256))):
-        assert hashlib.sha256(np.ascontiguousarray(array, "<f4").tobytes()).hexdigest() == \
-            fixture["buffer_sha256"][key], key
+    # Every reference parameter lands in one of our params and vice versa: the scalar counts agree.
+    template = jax.eval_shape(ditjax.make_policy(RELEASE).init, jax.random.PRNGKey(0))
+    assert ditjax.count_params(template) == sum(math.prod(s) for k, s in want.items()
+                                                if k not in (convert.PE_KEY, convert.TIME_W_KEY))
 
 
 # ----------------------------------------------------------------------------------------------- parity
