@@ -327,12 +327,46 @@ def _parity_skip_reason():
     return None
 
 
-@pytest.mark.skipif(_parity_skip_reason() is not None, reason=str(_parity_skip_reason()))
-def test_parity_with_reference_model():
+@pytest.fixture(scope="module")
+def parity():
+    reason = _parity_skip_reason()
+    if reason:
+        pytest.skip(reason)
     path = os.path.join(os.path.dirname(os.path.dirname(__file__)), "benchmarks", "parity_dit_policy.py")
     spec = importlib.util.spec_from_file_location("parity_dit_policy", path)
-    parity = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(parity)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_reads_a_real_trainer_checkpoint(parity, tmp_path):
+    """torch.save(dict(model=..., optim=..., schedule=..., global_step=...)) as the reference trainer writes it."""
+    import torch
+    diffusion_mod, resnet_mod = parity.import_reference(os.environ["DITJAX_DIT_POLICY_REF"])
+    agent = parity.build_reference(diffusion_mod, resnet_mod, parity.CONFIGS["small"])
+    optim = torch.optim.AdamW(agent.parameters(), lr=1e-4)
+    agent.train()
+    loss = agent(*_reference_batch(torch, parity.CONFIGS["small"]))
+    loss.backward()
+    optim.step()
+    path = tmp_path / "agent.ckpt"
+    torch.save(dict(model=agent.state_dict(), optim=optim.state_dict(), schedule={}, global_step=1), path)
+    cfg = parity.ditjax_config(parity.CONFIGS["small"])
+    from_file = convert.from_dit_policy(str(path), cfg)
+    sd = {k: v.detach().numpy() for k, v in agent.state_dict().items()}
+    for a, b in zip(jax.tree.leaves(from_file), jax.tree.leaves(convert.from_dit_policy(sd, cfg))):
+        np.testing.assert_array_equal(a, b)
+    back = convert.to_dit_policy(from_file, cfg, buffers_from=str(path))
+    assert set(back) == set(sd) and all(np.array_equal(back[k], v) for k, v in sd.items())
+
+
+def _reference_batch(torch, c, n=2):
+    imgs = {f"cam{i}": torch.randn(n, 3, c["image"], c["image"]) for i in range(c["n_cams"])}
+    return (imgs, torch.randn(n, c["odim"]), torch.randn(n, c["chunk"] * c["ac_dim"]),
+            torch.ones(n, c["chunk"] * c["ac_dim"]))
+
+
+def test_parity_with_reference_model(parity):
     result = parity.run_parity(os.environ["DITJAX_DIT_POLICY_REF"], config="small", batch=2)
     rows = result["rows"]
     eps = next(v for k, v in rows.items() if k.startswith("noise prediction"))
