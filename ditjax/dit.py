@@ -44,10 +44,15 @@ def time_frequencies(time_dim: int):
     return jnp.exp(-jnp.arange(half, dtype=jnp.float32) * (math.log(10000.0) / (half - 1)))
 
 
-def time_embedding(params, t_B, time_dim: int, dtype=jnp.float32):
-    """[cos(t w), sin(t w)] (cos first, as the reference) -> Linear -> SiLU -> Linear."""
+def time_features(t_B, time_dim: int):
+    """Sinusoidal features [B, time_dim] = [cos(t w), sin(t w)], cos first as the reference."""
     x = t_B.astype(jnp.float32)[:, None] * time_frequencies(time_dim)[None]
-    feats = jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=-1).astype(dtype)
+    return jnp.concatenate([jnp.cos(x), jnp.sin(x)], axis=-1)
+
+
+def time_embedding(params, t_B, time_dim: int, dtype=jnp.float32):
+    """time_features -> Linear -> SiLU -> Linear (reference `_TimeNetwork`)."""
+    feats = time_features(t_B, time_dim).astype(dtype)
     return nn.dense(params["fc2"], jax.nn.silu(nn.dense(params["fc1"], feats)))
 
 
