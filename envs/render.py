@@ -234,33 +234,31 @@ _HIT = {PLANE: _hit_plane, ELLIPSOID: _hit_ellipsoid, CAPSULE: _hit_capsule, CYL
         BOX: _hit_box}
 
 
-def _local_normal(p, size, gtype):
-    """Outward unit normal at local surface point p (components [...]) for the gathered geom type."""
+def _local_normal(p, size, gtype, present):
+    """Outward (unnormalised) normal at local surface point p for the gathered geom type.
+
+    Only the formulas of the types in `present` (static) are built: the select chain runs once per pixel.
+    """
     px, py, pz = p
     sx, sy, sz = size
-    # ellipsoid / sphere
-    ell = (px / (sx * sx), py / (sy * sy), pz / (sz * sz))
-    # capsule: from the closest point on the axis segment
-    cap = (px, py, pz - jnp.clip(pz, -sy, sy))
-    # cylinder: cap face where closer to the cap plane than to the side
-    radial = jnp.sqrt(px * px + py * py)
-    on_cap = jnp.abs(jnp.abs(pz) - sy) < jnp.abs(radial - sx)
-    cyl = (jnp.where(on_cap, 0.0, px), jnp.where(on_cap, 0.0, py), jnp.where(on_cap, jnp.sign(pz), 0.0))
-    # box: the face the point is closest to
-    gaps = [jnp.abs(jnp.abs(c) - s) for c, s in ((px, sx), (py, sy), (pz, sz))]
-    fx = (gaps[0] <= gaps[1]) & (gaps[0] <= gaps[2])
-    fy = ~fx & (gaps[1] <= gaps[2])
-    fz = ~fx & ~fy
-    box = (jnp.where(fx, jnp.sign(px), 0.0), jnp.where(fy, jnp.sign(py), 0.0), jnp.where(fz, jnp.sign(pz), 0.0))
-    plane = (jnp.zeros_like(px), jnp.zeros_like(px), jnp.ones_like(px))
-    n = []
-    for i in range(3):
-        v = plane[i]
-        v = jnp.where((gtype == SPHERE) | (gtype == ELLIPSOID), ell[i], v)
-        v = jnp.where(gtype == CAPSULE, cap[i], v)
-        v = jnp.where(gtype == CYLINDER, cyl[i], v)
-        v = jnp.where(gtype == BOX, box[i], v)
-        n.append(v)
+    n = [jnp.zeros_like(px), jnp.zeros_like(px), jnp.ones_like(px)]  # plane: +z
+    if ELLIPSOID in present:
+        ell = (px / (sx * sx), py / (sy * sy), pz / (sz * sz))
+        n = [jnp.where(gtype == ELLIPSOID, e, v) for e, v in zip(ell, n)]
+    if CAPSULE in present:  # from the closest point on the axis segment
+        cap = (px, py, pz - jnp.clip(pz, -sy, sy))
+        n = [jnp.where(gtype == CAPSULE, e, v) for e, v in zip(cap, n)]
+    if CYLINDER in present:  # cap face where the point is closer to the cap plane than to the side
+        on_cap = jnp.abs(jnp.abs(pz) - sy) < jnp.abs(jnp.sqrt(px * px + py * py) - sx)
+        cyl = (jnp.where(on_cap, 0.0, px), jnp.where(on_cap, 0.0, py), jnp.where(on_cap, jnp.sign(pz), 0.0))
+        n = [jnp.where(gtype == CYLINDER, e, v) for e, v in zip(cyl, n)]
+    if BOX in present:  # the face the point is closest to
+        gaps = [jnp.abs(jnp.abs(c) - h) for c, h in ((px, sx), (py, sy), (pz, sz))]
+        fx = (gaps[0] <= gaps[1]) & (gaps[0] <= gaps[2])
+        fy = ~fx & (gaps[1] <= gaps[2])
+        fz = ~fx & ~fy
+        box = (jnp.where(fx, jnp.sign(px), 0.0), jnp.where(fy, jnp.sign(py), 0.0), jnp.where(fz, jnp.sign(pz), 0.0))
+        n = [jnp.where(gtype == BOX, e, v) for e, v in zip(box, n)]
     return n
 
 
@@ -304,8 +302,7 @@ class Renderer:
 
         xy = jnp.asarray(s["rays"])                                                      # [C, P, 2]
         rx, ry = xy[..., 0], xy[..., 1]
-        # The barrier keeps XLA from re-running the whole hit chain inside every consumer fusion.
-        code = jax.lax.optimization_barrier(self._nearest(cam_pos, cam_mat, geom_pos, geom_mat, rx, ry))
+        code = self._nearest(cam_pos, cam_mat, geom_pos, geom_mat, rx, ry)
         t = jax.lax.bitcast_convert_type(code & ~s["slot_mask"], f32)
         hit = t <= s["zfar"]
         slot = jnp.where(hit, code & s["slot_mask"], 0)
@@ -323,21 +320,19 @@ class Renderer:
         x = [cam_pos[:, i:i + 1] + tt * dw[i] for i in range(3)]
         rel = [x[i] - pos[i] for i in range(3)]
         p = [sum(mat[3 * j + i] * rel[j] for j in range(3)) for i in range(3)]
-        n_loc = _local_normal(p, size, jnp.round(gtype).astype(jnp.int32))
+        n_loc = _local_normal(p, size, jnp.round(gtype).astype(jnp.int32), s["present"])
         n = [sum(mat[3 * i + j] * n_loc[j] for j in range(3)) for i in range(3)]
         inv_len = jax.lax.rsqrt(n[0] * n[0] + n[1] * n[1] + n[2] * n[2] + 1e-20)
         facing = (dw[0] * n[0] + dw[1] * n[1] + dw[2] * n[2]) * inv_len
         flip = jnp.where(facing > 0, -inv_len, inv_len)             # unit normal towards the camera
         n = [c * flip for c in n]
-        # Barrier: without it XLA recomputes the per-type normal code inside each consumer fusion.
-        n, x, facing = jax.lax.optimization_barrier((n, x, facing))
 
         lx, ly, lz = (light[:, i:i + 1] for i in range(3))
         lambert = jnp.maximum(0.0, -(n[0] * lx + n[1] * ly + n[2] * lz))
         headlight = jnp.abs(facing) * jax.lax.rsqrt(dw[0] * dw[0] + dw[1] * dw[1] + dw[2] * dw[2])
         if self.shadows:
             origin = [x[i] + s["eps"] * n[i] for i in range(3)]
-            lit = jax.lax.optimization_barrier(self._unoccluded(origin, (-lx, -ly, -lz), geom_pos, geom_mat))
+            lit = self._unoccluded(origin, (-lx, -ly, -lz), geom_pos, geom_mat)
             lambert = lambert * jnp.where(lit, 1.0, _SHADOW)
         shade = s["ambient"] + s["diffuse"] * lambert + s["head_diffuse"] * headlight
         colour = jnp.stack([jnp.where(hit, c * shade, s["background"][i]) for i, c in enumerate(colour)], -1)
@@ -447,9 +442,10 @@ def make_renderer(mj_model: mujoco.MjModel, cameras, height: int, width: int, *,
     if slot_bits > 12:
         raise ValueError(f"{len(vis_ids)} visible geoms is more than envs.render supports (4095)")
 
-    gtype = np.asarray(m.geom_type, np.int32)[vis_ids]
+    gtype = np.asarray(m.geom_type, np.int32)[vis_ids].copy()
     size = np.asarray(m.geom_size, np.float32)[vis_ids].copy()
     size[gtype == SPHERE] = size[gtype == SPHERE, :1]
+    gtype[gtype == SPHERE] = ELLIPSOID
 
     head = m.vis.headlight
     head_on = bool(head.active)
@@ -467,7 +463,7 @@ def make_renderer(mj_model: mujoco.MjModel, cameras, height: int, width: int, *,
     scene = dict(
         cam_ids=cam_ids, rays=_pixel_rays(m, cam_ids, int(height), int(width)),
         groups=_chunks(m, vis_ids, max(int(geoms_per_step), 1)),
-        vis_ids=vis_ids, rgb=rgba[:, :3], size=size, type=gtype,
+        vis_ids=vis_ids, rgb=rgba[:, :3], size=size, type=gtype, present=frozenset(gtype.tolist()),
         slot_mask=np.int32((1 << slot_bits) - 1), miss_bits=np.float32(_MISS).view(np.int32),
         znear=np.float32(m.vis.map.znear * extent), zfar=np.float32(m.vis.map.zfar * extent),
         eps=np.float32(1e-4 * extent), ambient=np.float32(ambient), diffuse=np.float32(diffuse),
