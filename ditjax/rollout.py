@@ -107,7 +107,8 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
     state0 = jax.vmap(env.reset)(k_reset)
 
     def observe(state):
-        obs = {"images": {c: state.obs["images"][c] for c in cfg.cameras}, "proprio": state.obs["proprio"]}
+        obs = {"images": {c: state.obs["images"][c] for c in cfg.cameras}, "proprio": state.obs["proprio"],
+               "step": state.info["step"]}  # policies ignore it; replay/scripted test policies use it
         if stats is not None:
             obs["proprio"] = normalize(stats["proprio"], obs["proprio"])
         if cfg.goal_dim:

@@ -1,0 +1,127 @@
+"""Closed-loop rollout: an expert-replaying policy reproduces the expert; seeds stack; mismatches are named."""
+
+import dataclasses
+from typing import NamedTuple
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import ditjax
+import envs
+from ditjax import evaluation as ev
+from ditjax.rollout import rollout, rollout_seeds
+from envs import experts
+
+TASK = "aloha_transfer_cube"
+N = 4
+
+
+class _Cfg(NamedTuple):
+    cameras: tuple
+    chunk: int
+    action_dim: int
+    goal_dim: int | None = None
+
+
+def replay_policy(chunk: int, action_dim: int):
+    """A 'policy' whose params are per-world action tracks; it returns the track from the current step on."""
+    def sample(params, obs, key, *, steps=None):
+        del key, steps
+        track_BTA = params["track"]
+        start = obs["step"]
+        return jax.vmap(lambda tr, s: jax.lax.dynamic_slice_in_dim(tr, s, chunk, axis=0))(track_BTA, start)
+    return ditjax.Policy(cfg=_Cfg((), chunk, action_dim), init=None, loss=None, sample=sample)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return envs.make(TASK, cameras=())
+
+
+@pytest.fixture(scope="module")
+def expert_run(env):
+    keys = jax.random.split(jax.random.PRNGKey(7), N)
+    traj, success = experts.run_episodes(env, keys)  # resets from split(key)[0], as rollout does
+    return keys, np.asarray(traj["actions"]), np.asarray(success)
+
+
+def test_replaying_the_expert_reproduces_its_success(env, expert_run, ensemble="none", query_every=8):
+    """Chunked execution of 16-step chunks queried every 8 steps replays the expert's actions exactly."""
+    keys, actions_BTA, success = expert_run
+    chunk = 16
+    pad = np.repeat(actions_BTA[:, -1:], chunk, axis=1)
+    policy = replay_policy(chunk, env.action_dim)
+    out = jax.jit(lambda p, k: rollout(policy, p, env, k, query_every=query_every, ensemble=ensemble))(
+        {"track": jnp.asarray(np.concatenate([actions_BTA, pad], axis=1))}, keys)
+    np.testing.assert_array_equal(np.asarray(out["success"]), success)
+    assert success.mean() > 0.5  # the comparison is only meaningful if the expert succeeds
+    assert np.all(np.asarray(out["length"]) == env.horizon)
+    assert not np.any(np.asarray(out["diverged"]))
+
+
+@pytest.fixture(scope="module")
+def tiny():
+    cam_env = envs.make(TASK, cameras=("cam_high",), image_size=(32, 32))
+    cfg = ditjax.PolicyConfig.preset("tiny", cameras=("cam_high",), image_size=(32, 32),
+                                     proprio_dim=cam_env.proprio_dim, action_dim=cam_env.action_dim, chunk=8,
+                                     sample_steps=2)
+    return cam_env, ditjax.make_policy(cfg)
+
+
+def test_stacked_seeds_equal_separate_calls(tiny):
+    env, policy = tiny
+    def trained_like(seed):  # at init adaLN-Zero outputs exactly 0 for every seed; perturb so seeds differ
+        p = policy.init(jax.random.PRNGKey(seed))
+        leaves, tree = jax.tree_util.tree_flatten(p)
+        keys = jax.random.split(jax.random.PRNGKey(100 + seed), len(leaves))
+        return jax.tree_util.tree_unflatten(tree, [x + 0.05 * jax.random.normal(k, x.shape) for x, k in
+                                                   zip(leaves, keys)])
+
+    p0, p1 = trained_like(0), trained_like(1)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    kw = dict(steps=6, query_every=2)
+    single = jax.jit(lambda p, k: rollout(policy, p, env, k, frames=1, **kw))
+    stacked = jax.jit(lambda p, k: rollout_seeds(policy, p, env, k, frames=1, **kw))
+    both = stacked(jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), p0, p1), keys)
+    for i, p in enumerate((p0, p1)):
+        one = single(p, keys)
+        for k in ("success", "progress", "length", "diverged"):
+            np.testing.assert_array_equal(np.asarray(both[k][i]), np.asarray(one[k]))
+        np.testing.assert_allclose(np.asarray(both["frames"]["action"][i]), np.asarray(one["frames"]["action"]),
+                                   rtol=1e-5, atol=1e-6)
+    assert both["frames"]["images"]["cam_high"].shape == (2, 6, 1, 32, 32, 3)
+    # different seeds act differently
+    assert not np.allclose(np.asarray(both["frames"]["action"][0]), np.asarray(both["frames"]["action"][1]))
+
+
+def test_mismatched_checkpoint_is_named(tiny):
+    env, policy = tiny
+    cfg = policy.cfg
+    ev.check_compatible(cfg, env)
+    with pytest.raises(ev.MismatchError, match="image size"):
+        ev.check_compatible(dataclasses.replace(cfg, image_size=(64, 64)), env)
+    with pytest.raises(ev.MismatchError, match="action dimension 7"):
+        ev.check_compatible(dataclasses.replace(cfg, action_dim=7), env)
+    with pytest.raises(ev.MismatchError, match="cam_top"):
+        ev.check_compatible(dataclasses.replace(cfg, cameras=("cam_top",)), env)
+
+
+def test_bad_rollout_arguments(tiny):
+    env, policy = tiny
+    keys = jax.random.split(jax.random.PRNGKey(0), 1)
+    with pytest.raises(ValueError, match="ensemble"):
+        rollout(policy, None, env, keys, ensemble="mean")
+    with pytest.raises(ValueError, match="query_every"):
+        rollout(policy, None, env, keys, query_every=100)
+
+
+def test_wilson_interval_and_summary():
+    lo, hi = ev.wilson_interval(45, 50)
+    assert 0.78 < lo < 0.79 and 0.95 < hi < 0.96  # textbook values for 45/50: [0.786, 0.957]
+    assert ev.wilson_interval(0, 10)[0] < 1e-12 and ev.wilson_interval(10, 10)[1] > 1 - 1e-12
+    s = ev.summarize(np.array([[1, 1, 0, 1], [1, 0, 0, 0]], np.float32), ["a", "b"])
+    assert s["per_seed"][0]["success"] == 0.75 and abs(s["mean"] - 0.5) < 1e-9
+    assert abs(s["sem"] - np.std([0.75, 0.25], ddof=1) / np.sqrt(2)) < 1e-9
+    assert "mean over 2 seed(s)" in ev.format_table("t", s)
