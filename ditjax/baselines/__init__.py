@@ -32,9 +32,9 @@ BASELINE_PRESETS: dict[str, dict] = {
     "act": _ACT,
     "dp_unet": _DP_UNET,
     "dp_transformer": _DP_TRANSFORMER,
-    "tiny_act": dict(_ACT, **_TINY, d_model=32, heads=4, ffn_dim=64, enc_layers=1, dec_layers=1),
-    "tiny_dp_unet": dict(_DP_UNET, **_TINY, unet_dims=(16, 32, 64), unet_kernel=3, spatial_softmax_kp=8),
-    "tiny_dp_transformer": dict(_DP_TRANSFORMER, **_TINY, d_model=32, heads=4, ffn_dim=64, dec_layers=2,
+    "tiny_act": dict(_ACT, **_TINY, d_model=64, heads=4, ffn_dim=128, enc_layers=1, dec_layers=1),
+    "tiny_dp_unet": dict(_DP_UNET, **_TINY, unet_dims=(16, 32), unet_kernel=3, spatial_softmax_kp=8),
+    "tiny_dp_transformer": dict(_DP_TRANSFORMER, **_TINY, d_model=32, heads=4, ffn_dim=64, dec_layers=1,
                                 spatial_softmax_kp=8),
 }
 

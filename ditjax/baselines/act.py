@@ -7,6 +7,11 @@ cross-attention to the encoder memory and a ReLU FFN, then a final LayerNorm and
 As in DETR/ACT, positions (and the query embeddings) are added to attention queries and keys in every layer,
 never to values; the decoder input itself starts at zero. Loss: L1 on the valid (unmasked) chunk steps.
 
+Differences from the ACT release, on purpose: no CVAE (so no latent token); obs_pos "sinusoidal" is a 1-D sine
+table over the whole token sequence rather than DETR's 2-D sine per camera map plus learned embeddings for the
+extra tokens; the decoder output is its last layer (the release stacks every layer's output and reads index 0,
+so only its first decoder layer ever trained: set dec_layers=1 to reproduce that function exactly).
+
 Param names follow ACT's `detr/models/transformer.py` / `detr_vae.py` (`input_proj`, `input_proj_robot_state`,
 `query_embed`, `encoder/i/{self_attn,linear1,linear2,norm1,norm2}`, `decoder/i/{self_attn,multihead_attn,...}`,
 `decoder_norm`, `action_head`), so a converter can map torch keys one-to-one.
@@ -91,7 +96,7 @@ def init(key, cfg) -> nn.Params:
     _, width = vision.token_shape(cfg.tokenizer, cfg.image_size)
     k_tok, k_in, k_prop, k_goal, k_pos, k_enc, k_q, k_dec, k_head = jax.random.split(key, 9)
     params = {
-        "tokenizer": obs_lib.tokenizers_init(k_tok, cfg),
+        "tokenizers": obs_lib.tokenizers_init(k_tok, cfg),
         "input_proj": nn.dense_init(k_in, width, d, init="torch"),   # ACT's 1x1 conv, shared by the cameras
         "encoder": [encoder_layer_init(k, d, cfg.ffn_dim) for k in jax.random.split(k_enc, cfg.enc_layers)],
         "query_embed": jax.random.normal(k_q, (cfg.chunk, d), jnp.float32),  # nn.Embedding: N(0, 1)
@@ -113,7 +118,7 @@ def apply(params, cfg, obs, *, key=None, train: bool = False):
     dtype = policy.compute_dtype(cfg)
     p = nn.cast_tree(params, dtype) if dtype != jnp.float32 else params
     k_prop, k_enc, k_dec = split_keys(key, 3)
-    cams = obs_lib.camera_tokens(p["tokenizer"], cfg, obs, dtype)
+    cams = obs_lib.camera_tokens(p["tokenizers"], cfg, obs, dtype)
     tokens = [nn.dense(p["input_proj"], jnp.concatenate(cams, axis=1))]
     if cfg.proprio_dim:
         prop = obs_lib.proprio(cfg, obs, dtype, key=k_prop, train=train)
@@ -132,7 +137,11 @@ def apply(params, cfg, obs, *, key=None, train: bool = False):
 
 
 def masked_l1(pred_BTA, target_BTA, mask_BT):
-    """Mean absolute error over valid chunk steps only (padded steps contribute nothing, not even to the count)."""
+    """Mean absolute error over valid chunk steps only.
+
+    Padded steps contribute nothing, not even to the count (the ACT release divides by all steps, which
+    down-weights episodes' ends); this matches `diffusion.masked_mse`.
+    """
     mask = mask_BT.astype(jnp.float32)[..., None]
     err = jnp.abs(pred_BTA.astype(jnp.float32) - target_BTA.astype(jnp.float32))
     return (err * mask).sum() / jnp.maximum(mask.sum() * pred_BTA.shape[-1], 1.0)

@@ -88,8 +88,9 @@ def decoder_layer(params, x_BTD, memory_BMD, *, heads, rate, key=None, train=Fal
 
 def check_config(cfg) -> None:
     obs_lib.check_config(cfg)
-    if cfg.d_model % cfg.heads or cfg.d_model % 4:
-        raise ValueError(f"dp_transformer: d_model={cfg.d_model} must be a multiple of 4 and of heads={cfg.heads}")
+    if cfg.d_model % cfg.heads or cfg.d_model % 2 or cfg.d_model < 4:
+        raise ValueError(f"dp_transformer: d_model={cfg.d_model} must be even, >= 4 (sinusoidal time token) and "
+                         f"divisible by heads={cfg.heads}")
     if cfg.dec_layers < 1 or cfg.enc_layers < 0:
         raise ValueError(f"dp_transformer: needs dec_layers >= 1 and enc_layers >= 0 (0 = DP's MLP condition "
                          f"encoder), got {cfg.dec_layers}, {cfg.enc_layers}")
