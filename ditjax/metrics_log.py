@@ -35,6 +35,11 @@ class MetricsLog:
         if len(pts) < 2:
             return None
         out = self.path.with_name(f"{key}_curve.png")
+        try:
+            import cv2  # noqa: F401
+        except ImportError:
+            print(f"loss curve skipped: OpenCV is not installed (the data is in {self.path})")
+            return None
         plot_curve(np.array(pts, dtype=np.float64), out, title=f"{key} vs step", log_y=True)
         return out
 

@@ -21,9 +21,9 @@ import threading
 import uuid
 import warnings
 
-import cv2
 import numpy as np
 
+from ditjax.data import codec as codec_lib
 from ditjax.data.episode import EpisodeError, episode_paths, read_episode, read_episode_info
 from ditjax.data.normalize import NormStats, compute_stats, normalize, stats_from_dict, stats_to_dict
 
@@ -56,10 +56,7 @@ def _atomic_save(path: pathlib.Path, array: np.ndarray):
 def _resize(frames_THWC: np.ndarray, hw) -> np.ndarray:
     if frames_THWC.shape[1:3] == tuple(hw):
         return frames_THWC
-    h, w = hw
-    shrink = h <= frames_THWC.shape[1] and w <= frames_THWC.shape[2]
-    interp = cv2.INTER_AREA if shrink else cv2.INTER_LINEAR  # INTER_AREA for downscaling, as the reference
-    return np.stack([cv2.resize(f, (w, h), interpolation=interp) for f in frames_THWC])
+    return np.stack([codec_lib.resize(f, hw) for f in frames_THWC])
 
 
 def _warn_skipped(skipped):

@@ -23,8 +23,9 @@ import pathlib
 import re
 import uuid
 
-import cv2
 import numpy as np
+
+from ditjax.data import codec as codec_lib
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
@@ -175,14 +176,10 @@ def _checked_arrays(episode: Episode, where: str):
 
 
 def _encode_image(rgb_HW3: np.ndarray, codec: str, jpeg_quality: int) -> bytes:
-    bgr = np.ascontiguousarray(rgb_HW3[..., ::-1])  # OpenCV works in BGR
-    if codec == "jpeg":
-        ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, int(jpeg_quality)])
-    else:
-        ok, buf = cv2.imencode(".png", bgr, [cv2.IMWRITE_PNG_COMPRESSION, 3])
-    if not ok:
-        raise EpisodeError(f"OpenCV failed to encode a {rgb_HW3.shape} image as {codec}")
-    return buf.tobytes()
+    try:
+        return codec_lib.encode(rgb_HW3, codec, jpeg_quality)
+    except codec_lib.CodecError as e:
+        raise EpisodeError(str(e)) from None
 
 
 def _stamp(t_ns: int) -> dict:
@@ -315,10 +312,10 @@ def _decode_image(data_b64: str, path, cam: str, t: int) -> np.ndarray:
         buf = np.frombuffer(base64.b64decode(data_b64, validate=True), np.uint8)
     except (ValueError, TypeError) as e:
         raise EpisodeError(f"{path}: /camera/{cam} step {t}: image data is not valid base64 ({e})") from None
-    bgr = cv2.imdecode(buf, cv2.IMREAD_COLOR) if buf.size else None
-    if bgr is None:
+    rgb = codec_lib.decode(buf.tobytes())
+    if rgb is None:
         raise EpisodeError(f"{path}: /camera/{cam} step {t}: image bytes do not decode (corrupt JPEG/PNG)")
-    return bgr[..., ::-1]
+    return rgb
 
 
 def read_episode(path, *, cameras=None) -> Episode:

@@ -14,11 +14,11 @@ import dataclasses
 import pathlib
 import struct
 
-import cv2
 import numpy as np
 from mcap.reader import make_reader
 from mcap.writer import Writer
 
+from ditjax.data import codec as codec_lib
 from ditjax.data.episode import Episode, EpisodeError
 
 COMPRESSED_IMAGE = "sensor_msgs/msg/CompressedImage"
@@ -196,10 +196,10 @@ def image_to_rgb(schema_name: str, data: bytes) -> np.ndarray:
     """uint8[H, W, 3] RGB pixels of a CDR CompressedImage or Image message."""
     if schema_name == COMPRESSED_IMAGE:
         msg = decode_compressed_image(data)
-        bgr = cv2.imdecode(np.frombuffer(msg["data"], np.uint8), cv2.IMREAD_COLOR) if msg["data"] else None
-        if bgr is None:
+        rgb = codec_lib.decode(bytes(msg["data"]))
+        if rgb is None:
             raise ValueError(f"compressed image (format {msg['format']!r}) does not decode")
-        return bgr[..., ::-1]
+        return rgb
     msg = decode_image(data)
     channels = {"rgb8": 3, "bgr8": 3, "rgba8": 4, "bgra8": 4}.get(msg["encoding"])
     if channels is None:
@@ -357,7 +357,7 @@ def import_bag(bag, topic_map: TopicMap, *, fps: float, task: str = "", instruct
             except (ValueError, struct.error) as e:
                 raise EpisodeError(f"{f}: {topic} message {count - 1}: {e}") from None
             if image_size is not None:
-                rgb = cv2.resize(rgb, (image_size[1], image_size[0]), interpolation=cv2.INTER_AREA)
+                rgb = codec_lib.resize(rgb, image_size)
             for tick in ticks_here:
                 frames[tick] = rgb
         shapes = {fr.shape for fr in frames}
