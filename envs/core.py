@@ -119,7 +119,10 @@ class Env:
         """Randomised initial state of one world."""
         data = mjx.make_data(self.mjx_model)
         data, instruction = self._reset_data(key, data)
-        data = mjx.forward(self.mjx_model, data)
+        # Positions only (bodies, geoms, sites, cameras): all that observations and experts read
+        # at reset; the first step's mjx.step runs the full forward pass. A full mjx.forward here
+        # would double the compile time of every reset.
+        data = mjx.camlight(self.mjx_model, mjx.kinematics(self.mjx_model, data))
         return EnvState(
             data=data, obs=self._obs(data), reward=jnp.float32(0.0),
             done=jnp.array(False), success=jnp.float32(0.0),

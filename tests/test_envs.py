@@ -1,0 +1,172 @@
+"""ALOHA MJX envs: jit/vmap reset and step, reset ranges, agreement with MuJoCo C, NaN isolation."""
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+import envs
+from envs import aloha
+from envs.tasks import insertion, transfer_cube
+
+BATCH = 8
+SETTLE_STEPS = 10
+# MJX runs in float32 and C MuJoCo in float64 with the same solver settings; over 50 control steps
+# (200 physics steps) of a moving arm the trajectories may drift apart by float round-off only
+# (measured on CPU: 3e-7).
+MJX_VS_C_ATOL = 1e-4
+
+
+@pytest.fixture(scope="module", params=envs.TASKS)
+def task(request):
+    """One env per task with its batched reset/step compiled once and shared by every test."""
+    env = envs.make(request.param, cameras=())
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(env.step))
+    keys = jax.random.split(jax.random.PRNGKey(0), BATCH)
+    state0 = reset(keys)
+    hold = jnp.broadcast_to(jax.vmap(aloha.qpos_to_proprio)(state0.data.qpos), (BATCH, env.action_dim))
+    state = state0
+    for _ in range(SETTLE_STEPS):
+        state = step(state, hold)
+    return {"env": env, "reset": reset, "step": step, "state0": state0, "settled": state, "hold": hold}
+
+
+def test_registry_and_errors():
+    assert set(envs.TASKS) == {"aloha_transfer_cube", "aloha_insertion"}
+    with pytest.raises(ValueError, match="unknown task"):
+        envs.make("aloha_nope", cameras=())
+    with pytest.raises(ValueError, match="unknown camera"):
+        envs.make("aloha_transfer_cube", cameras=("cam_nope",))
+
+
+def test_static_attributes(task):
+    env = task["env"]
+    assert env.action_dim == env.proprio_dim == 14
+    assert env.horizon == 400 and env.control_dt == pytest.approx(0.02) and env.fps == pytest.approx(50.0)
+    assert env.n_substeps * env.mj_model.opt.timestep == pytest.approx(env.control_dt)
+    assert env.robot == "aloha" and len(env.instructions) >= 1 and env.cameras == ()
+    cams = {env.mj_model.camera(i).name for i in range(env.mj_model.ncam)}
+    assert set(envs.ALL_CAMERAS) <= cams
+
+
+def test_reset_and_step_shapes_finite(task):
+    env, state0, state = task["env"], task["state0"], task["settled"]
+    for s in (state0, state):
+        assert s.obs["proprio"].shape == (BATCH, 14) and s.obs["proprio"].dtype == jnp.float32
+        assert s.obs["images"] == {}
+        assert s.reward.shape == s.done.shape == s.success.shape == (BATCH,)
+        assert s.info["step"].dtype == jnp.int32 and s.info["diverged"].shape == (BATCH,)
+        assert s.data.qpos.shape == (BATCH, env.mj_model.nq)
+        assert np.all(np.isfinite(np.asarray(s.data.qpos))) and np.all(np.isfinite(np.asarray(s.data.qvel)))
+        assert "progress" in s.metrics and s.metrics["progress"].shape == (BATCH,)
+        assert np.all((np.asarray(s.success) >= 0) & (np.asarray(s.success) <= 1))
+        assert np.all((0 <= np.asarray(s.info["instruction"])) & (np.asarray(s.info["instruction"]) < len(env.instructions)))
+    np.testing.assert_array_equal(np.asarray(state.info["step"]), SETTLE_STEPS)
+    assert not np.any(np.asarray(state.done)) and not np.any(np.asarray(state.info["diverged"]))
+    # Holding the start pose keeps the arms where they are (servos hold against gravity).
+    np.testing.assert_allclose(np.asarray(state.obs["proprio"]), np.asarray(state0.obs["proprio"]), atol=0.02)
+
+
+def test_reset_ranges_and_zero_success(task):
+    env, reset = task["env"], task["reset"]
+    for seed in range(3):
+        s = reset(jax.random.split(jax.random.PRNGKey(100 + seed), BATCH))
+        assert np.all(np.asarray(s.success) == 0) and np.all(np.asarray(s.reward) == 0)
+        assert np.all(np.asarray(s.metrics["progress"]) == 0) and not np.any(np.asarray(s.done))
+        np.testing.assert_allclose(np.asarray(s.data.qpos[:, :16]), np.broadcast_to(aloha.START_ARM_POSE, (BATCH, 16)))
+        if env.name == "aloha_transfer_cube":
+            boxes = [(np.asarray(jax.vmap(env.cube_pos)(s.data)), transfer_cube.CUBE_X, transfer_cube.CUBE_Y)]
+        else:
+            peg = np.asarray(jax.vmap(env.peg_pose)(s.data)[0])
+            sock = np.asarray(jax.vmap(env.socket_pose)(s.data)[0])
+            boxes = [(peg, insertion.PEG_X, insertion.PEG_Y), (sock, insertion.SOCKET_X, insertion.SOCKET_Y)]
+        for pos, (x0, x1), (y0, y1) in boxes:
+            assert np.all((pos[:, 0] >= x0) & (pos[:, 0] <= x1)), pos
+            assert np.all((pos[:, 1] >= y0) & (pos[:, 1] <= y1)), pos
+            assert np.ptp(pos[:, 0]) > 0 and np.ptp(pos[:, 1]) > 0    # actually randomised
+
+
+def test_objects_rest_on_table(task):
+    env, state = task["env"], task["settled"]
+    adr = 16
+    obj = np.asarray(state.data.qpos[:, adr:])
+    # Spawned resting: after settling the objects have barely moved.
+    np.testing.assert_allclose(obj, np.asarray(task["state0"].data.qpos[:, adr:]), atol=3e-3)
+
+
+def test_mjx_step_matches_mujoco_c(task):
+    """50 control steps of a moving arm from the same state: MJX vs mj_step agree within tolerance."""
+    env, step, state = task["env"], task["step"], task["settled"]
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    world = 0
+    d.qpos[:] = np.asarray(state.data.qpos[world], np.float64)
+    d.qvel[:] = np.asarray(state.data.qvel[world], np.float64)
+    d.qacc_warmstart[:] = np.asarray(state.data.qacc_warmstart[world], np.float64)
+    d.time = float(state.data.time[world])
+    base = np.asarray(task["hold"][world])
+    s = state
+    for k in range(50):
+        action = base.copy()
+        action[[0, 1, 2, 7, 8, 9]] += 0.3 * np.sin(0.1 * k) * np.array([1, 0.5, -0.5, -1, 0.5, -0.5])
+        action[[6, 13]] = 0.5 + 0.5 * np.sin(0.2 * k)
+        s = step(s, jnp.broadcast_to(jnp.asarray(action, jnp.float32), (BATCH, 14)))
+        d.ctrl[:] = np.asarray(env._ctrl(jnp.asarray(action, jnp.float32)), np.float64)
+        for _ in range(env.n_substeps):
+            mujoco.mj_step(m, d)
+    q_mjx = np.asarray(s.data.qpos[world], np.float64)
+    arm_moved = np.abs(d.qpos[:16] - np.asarray(state.data.qpos[world, :16])).max()
+    assert arm_moved > 0.1, "the comparison must exercise real motion"
+    err = np.abs(q_mjx - d.qpos)
+    print(f"{env.name}: max |qpos_mjx - qpos_c| over 50 control steps = {err.max():.2e}")
+    assert err.max() < MJX_VS_C_ATOL, err
+
+
+def test_nan_in_one_world_is_isolated(task):
+    env, step, state = task["env"], task["step"], task["settled"]
+    bad = 3
+    dirty = state.replace(data=state.data.replace(qpos=state.data.qpos.at[bad, 2].set(jnp.nan)))
+    clean_s, dirty_s = state, dirty
+    for _ in range(3):
+        clean_s = step(clean_s, task["hold"])
+        dirty_s = step(dirty_s, task["hold"])
+    others = np.arange(BATCH) != bad
+    for name, get in [("qpos", lambda s: s.data.qpos), ("qvel", lambda s: s.data.qvel),
+                      ("proprio", lambda s: s.obs["proprio"]), ("reward", lambda s: s.reward),
+                      ("success", lambda s: s.success), ("done", lambda s: s.done)]:
+        np.testing.assert_array_equal(np.asarray(get(dirty_s))[others], np.asarray(get(clean_s))[others], err_msg=name)
+    assert bool(dirty_s.info["diverged"][bad]) and bool(dirty_s.done[bad]) and float(dirty_s.success[bad]) == 0.0
+    assert not np.any(np.asarray(dirty_s.info["diverged"])[others])
+    # The diverged world is frozen at a sanitised state: no NaN left anywhere in it.
+    for leaf in jax.tree_util.tree_leaves(dirty_s):
+        leaf = np.asarray(leaf)
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf[bad]))
+
+
+def test_kinematics_match_mujoco():
+    env = envs.make("aloha_transfer_cube", cameras=())
+    m, d = env.mj_model, mujoco.MjData(env.mj_model)
+    rng = np.random.default_rng(0)
+    d.qpos[:16] = aloha.START_ARM_POSE + rng.uniform(-0.5, 0.5, 16) * np.array([1] * 6 + [0, 0] + [1] * 6 + [0, 0])
+    mujoco.mj_forward(m, d)
+    for arm, sl in (("left", slice(0, 6)), ("right", slice(8, 14))):
+        pos, rot = env.kinematics[arm].fk(jnp.asarray(d.qpos[sl], jnp.float32))
+        np.testing.assert_allclose(pos, d.site(f"{arm}/ee").xpos, atol=1e-5)
+        np.testing.assert_allclose(rot, d.body(f"{arm}/gripper_link").xmat.reshape(3, 3), atol=1e-5)
+        # IK recovers a reachable pose.
+        q = env.kinematics[arm].ik(jnp.asarray(aloha.START_ARM_POSE[:6]), pos, rot, iters=60)
+        pos2, rot2 = env.kinematics[arm].fk(q)
+        np.testing.assert_allclose(pos2, pos, atol=1e-3)
+        np.testing.assert_allclose(rot2, rot, atol=2e-2)
+
+
+def test_gripper_mapping_round_trip():
+    action = jnp.asarray(np.random.default_rng(1).uniform(0, 1, 14), jnp.float32)
+    np.testing.assert_allclose(aloha.ctrl_to_action(aloha.action_to_ctrl(action)), action, atol=1e-6)
+    ctrl = aloha.action_to_ctrl(action)
+    assert float(ctrl[6]) == pytest.approx(-float(ctrl[7])) and float(ctrl[14]) == pytest.approx(-float(ctrl[15]))
+    assert aloha.gripper_normalize(aloha.GRIPPER_OPEN) == pytest.approx(1.0)
+    assert aloha.gripper_normalize(aloha.GRIPPER_CLOSE) == pytest.approx(0.0)
