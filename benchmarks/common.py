@@ -48,13 +48,14 @@ def jax_bf16_matmul_tflops(n: int = 8192, iters: int = 20) -> float:
 
 
 def stub_reference_imports() -> None:
-    """Stub what the reference imports but the ResNet-GN DiT path never uses: r3m, timm (ViT), wandb, hydra."""
+    """Stub what the reference imports but the ResNet-GN DiT path never uses: r3m and timm (its ViT)."""
+    import importlib.machinery
     import importlib.util
-    for name in ("r3m", "wandb", "hydra"):
-        if name not in sys.modules and importlib.util.find_spec(name) is None:
-            mod = types.ModuleType(name)
-            mod.load_r3m = lambda *a, **k: None
-            sys.modules[name] = mod
+    if "r3m" not in sys.modules and importlib.util.find_spec("r3m") is None:
+        mod = types.ModuleType("r3m")
+        mod.__spec__ = importlib.machinery.ModuleSpec("r3m", None)  # diffusers probes packages via find_spec
+        mod.load_r3m = lambda *a, **k: None
+        sys.modules["r3m"] = mod
     if "timm" not in sys.modules and importlib.util.find_spec("timm") is None:
         import torch
         vt = types.ModuleType("timm.models.vision_transformer")
@@ -64,6 +65,8 @@ def stub_reference_imports() -> None:
         models.vision_transformer = vt
         timm = types.ModuleType("timm")
         timm.models = models
+        for m, n in ((vt, "timm.models.vision_transformer"), (models, "timm.models"), (timm, "timm")):
+            m.__spec__ = importlib.machinery.ModuleSpec(n, None)
         sys.modules.update({"timm": timm, "timm.models": models, "timm.models.vision_transformer": vt})
 
 

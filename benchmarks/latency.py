@@ -44,18 +44,19 @@ def ours(batch: int, dtype: str, iters: int) -> dict:
 def reference(ref: str, batch: int, mode: str, iters: int) -> dict:
     import torch
     from common import build_reference_agent
-    agent = build_reference_agent(ref).to("cuda").eval()
-    imgs = {f"cam{i}": torch.randn(batch, 1, 3, 224, 224, device="cuda") for i in range(3)}
-    obs = torch.randn(batch, 14, device="cuda")
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
+    agent = build_reference_agent(ref).to(dev).eval()
+    imgs = {f"cam{i}": torch.randn(batch, 1, 3, 224, 224, device=dev) for i in range(3)}
+    obs = torch.randn(batch, 14, device=dev)
 
     @torch.no_grad()
     def one():
         if mode == "bf16":
-            with torch.autocast("cuda", dtype=torch.bfloat16):
+            with torch.autocast(dev, dtype=torch.bfloat16):
                 return agent.get_actions(imgs, obs, n_steps=10)
         return agent.get_actions(imgs, obs, n_steps=10)
 
-    t = time_calls(one, iters, warmup=5, sync=lambda o: torch.cuda.synchronize())
+    t = time_calls(one, iters, warmup=5, sync=lambda o: torch.cuda.synchronize() if dev == "cuda" else None)
     return {"impl": "reference", "batch": batch, "dtype": mode, "p50_ms": float(np.median(t)) * 1e3,
             "p99_ms": float(np.percentile(t, 99)) * 1e3}
 

@@ -15,6 +15,7 @@ from __future__ import annotations
 import argparse
 import sys
 import time
+import types
 from pathlib import Path
 
 import numpy as np
@@ -113,7 +114,9 @@ def sequential(task, steps, size, preset, dtype):
                                      action_dim=env.action_dim, chunk=100, compute_dtype=dtype)
     policy = ditjax.make_policy(cfg)
     params = policy.init(jax.random.PRNGKey(0))
-    render = jax.jit(make_renderer(env.mj_model, CAMS, size, size))
+    renderer = make_renderer(env.mj_model, CAMS, size, size)
+    fields = ("cam_xpos", "cam_xmat", "geom_xpos", "geom_xmat", "xmat", "xpos", "light_xpos", "light_xdir")
+    render = jax.jit(lambda arrays: renderer(types.SimpleNamespace(**arrays)))
     sample = jax.jit(policy.sample)
     m = env.mj_model
     d = mujoco.MjData(m)
@@ -122,8 +125,7 @@ def sequential(task, steps, size, preset, dtype):
     n_sub = env.n_substeps
 
     def one_step(t):
-        dx = mjx.put_data(m, d)
-        rgb = render(dx).rgb
+        rgb = render({f: getattr(d, f) for f in fields}).rgb  # the C data's poses, rendered on the device
         obs = {"images": {c: rgb[i][None] for i, c in enumerate(CAMS)},
                "proprio": jnp.asarray(state.obs["proprio"])[None]}
         chunk = np.asarray(sample(params, obs, jax.random.PRNGKey(t)))

@@ -63,7 +63,7 @@ def ours(preset: str, dtype: str, batch: int, iters: int, augment: bool) -> dict
 def reference(ref: str, mode: str, batch: int, iters: int) -> dict:
     import torch
     from common import build_reference_agent
-    dev = "cuda"
+    dev = "cuda" if torch.cuda.is_available() else "cpu"
     agent = build_reference_agent(ref).to(dev).train()
     opt = torch.optim.AdamW(agent.parameters(), lr=3e-4, betas=(0.95, 0.999), weight_decay=1e-6)
     g = torch.Generator(device="cpu").manual_seed(0)
@@ -80,18 +80,18 @@ def reference(ref: str, mode: str, batch: int, iters: int) -> dict:
         if mode == "f32":
             loss = fwd(imgs, obs, ac, mask)
         else:
-            with torch.autocast("cuda", dtype=torch.bfloat16):
+            with torch.autocast(dev, dtype=torch.bfloat16):
                 loss = fwd(imgs, obs, ac, mask)
         loss.backward()
         opt.step()
         return loss
 
-    t = time_calls(one, iters, warmup=5 if mode == "bf16_compile" else 3, sync=lambda o: torch.cuda.synchronize())
+    t = time_calls(one, iters, warmup=5 if mode == "bf16_compile" else 3, sync=lambda o: torch.cuda.synchronize() if dev == "cuda" else None)
     ms = float(np.median(t)) * 1e3
     n = sum(p.numel() for p in agent.parameters())
     return {"impl": "reference", "preset": "dit_release", "dtype": mode, "augment": False, "batch": batch, "ms": ms,
             "p90_ms": float(np.percentile(t, 90)) * 1e3, "samples_s": batch / (ms / 1e3), "params_m": n / 1e6,
-            "peak_gib": torch.cuda.max_memory_allocated() / 2 ** 30,
+            "peak_gib": torch.cuda.max_memory_allocated() / 2 ** 30 if dev == "cuda" else float("nan"),
             "tf32_matmul": torch.backends.cuda.matmul.allow_tf32}
 
 

@@ -96,14 +96,15 @@ class PolicyConfig:
     @classmethod
     def preset(cls, name: str, **overrides) -> "PolicyConfig":
         """A named preset (see PRESETS) with field overrides, e.g. preset("tiny", cameras=("cam",))."""
-        if name not in PRESETS:
-            raise ValueError(f"unknown policy preset {name!r}; available presets: {sorted(PRESETS)}")
+        presets = all_presets()
+        if name not in presets:
+            raise ValueError(f"unknown policy preset {name!r}; available presets: {sorted(presets)}")
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(overrides) - fields)
         if unknown:
             raise ValueError(f"PolicyConfig.preset({name!r}): unknown field(s) {unknown}; valid fields: "
                              f"{sorted(fields)}")
-        return cls(**{**PRESETS[name], **overrides})
+        return cls(**{**presets[name], **overrides})
 
     def to_dict(self) -> dict:
         """JSON-serialisable form; PolicyConfig(**d) rebuilds it."""
@@ -112,7 +113,7 @@ class PolicyConfig:
 
 _TINY = dict(tokenizer="conv_stem", image_size=(64, 64), proprio_dim=4, action_dim=4, chunk=8, d_model=32,
              heads=4, ffn_dim=64, enc_layers=2, dec_layers=2, time_dim=32, train_timesteps=100, sample_steps=5,
-             unet_dims=(16, 32), unet_kernel=3, spatial_softmax_kp=8)
+             unet_dims=(16, 32), unet_kernel=3, spatial_softmax_kp=8, dropout=0.0, token_dropout=0.0)
 
 PRESETS: dict[str, dict] = {
     # Reference release (dit-policy experiments/agent/diffusion.yaml + features/resnet_gn_nopool.yaml).
@@ -126,15 +127,14 @@ PRESETS: dict[str, dict] = {
     "dit_adaln_nonzero": dict(decoder="adaln_nonzero"),
     # Paper Table 4 "No ResNet": conv stems, transformer deepened to the paper's ~85M parameters.
     "dit_no_resnet": dict(tokenizer="conv_stem", enc_layers=10, dec_layers=10),
-    # Baselines (paper Sec. 5.1), built by ditjax.baselines.make_baseline. ACT: DETR defaults of tonyzhaozh/act.
-    "act": dict(kind="act", ffn_dim=3200, enc_layers=4, dec_layers=7),
-    "dp_unet": dict(kind="dp_unet", chunk=16, sample_steps=10),
-    "dp_transformer": dict(kind="dp_transformer", chunk=16, d_model=256, heads=4, ffn_dim=1024, enc_layers=8,
-                           dec_layers=8, dropout=0.3),
-    "tiny_act": dict(_TINY, kind="act"),
-    "tiny_dp_unet": dict(_TINY, kind="dp_unet"),
-    "tiny_dp_transformer": dict(_TINY, kind="dp_transformer"),
+    # Baselines (paper Sec. 5.1): act, dp_unet, dp_transformer, tiny_* live in ditjax.baselines.BASELINE_PRESETS.
 }
+
+
+def all_presets() -> dict[str, dict]:
+    """The DiT presets here plus the baselines' (imported lazily: the baselines import this module)."""
+    from ditjax.baselines import BASELINE_PRESETS
+    return {**BASELINE_PRESETS, **PRESETS}
 
 
 def register_preset(name: str, **fields) -> None:
