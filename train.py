@@ -44,6 +44,7 @@ def parse_args(argv=None):
     p.add_argument("--no-augment", action="store_true", help="disable the random shift/crop augmentation")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
     p.add_argument("--save-every", type=int, default=None)
+    p.add_argument("--max-minutes", type=float, default=None, help="stop (after saving) after this wall time")
     p.add_argument("--log-every", type=int, default=None)
     p.add_argument("--skip-bad", action="store_true", help="skip corrupt episodes instead of stopping")
     p.add_argument("--cache", type=Path, default=None, help="decoded-dataset cache folder (default DATA/.cache)")
@@ -142,7 +143,8 @@ def main(argv=None):
         tr_kwargs.update(steps=DEFAULT_STEPS, batch_size=DEFAULT_BATCH, warmup_steps=100, save_every=500, lr=1e-3)
     for name, value in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
                         ("ema", args.ema), ("save_every", args.save_every), ("log_every", args.log_every),
-                        ("eval_every", args.eval_every), ("eval_episodes", args.eval_episodes)):
+                        ("eval_every", args.eval_every), ("eval_episodes", args.eval_episodes),
+                        ("max_minutes", args.max_minutes)):
         if value is not None:
             tr_kwargs[name] = value
     if args.no_augment:

@@ -94,8 +94,7 @@ def policy_flops(preset, size, dtype):
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
     obs = {"images": {c: jax.ShapeDtypeStruct((1, size, size, 3), np.uint8) for c in CAMS},
            "proprio": jax.ShapeDtypeStruct((1, 14), np.float32)}
-    comp = jax.jit(policy.sample).lower(params, obs, jax.random.PRNGKey(0)).compile()
-    cost = comp.cost_analysis()
+    cost = jax.jit(policy.sample).lower(params, obs, jax.random.PRNGKey(0)).cost_analysis()  # pre-optimisation
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
     return float(cost["flops"]) if cost and "flops" in cost else float("nan")
 

@@ -3,7 +3,7 @@
     python benchmarks/train_step.py [--reference PATH_TO_DIT_POLICY] [--batch 150] [--out benchmarks/train_step.md]
 
 Each case runs in its own process (clean peak-memory counter). Reports ms/step, samples/s, model FLOPs per
-step from XLA's cost analysis, MFU against the card's measured bf16 matmul rate, and peak device memory.
+step from XLA's (pre-optimisation) cost analysis, MFU against the card's measured bf16 matmul rate, and peak device memory.
 The reference is timed with its own code (eager f32, bf16 autocast, bf16 autocast + torch.compile) on the
 same shapes: 3 cameras at 224x224, 14-D proprio/actions, chunk 100.
 """
@@ -41,9 +41,12 @@ def ours(preset: str, dtype: str, batch: int, iters: int, augment: bool) -> dict
         batch_np["goal"] = rng.normal(size=(batch, cfg.goal_dim)).astype(np.float32)
     data = jax.device_put(batch_np)
     step = T.jit_train_step(T.make_train_step(policy, tcfg, jax.random.PRNGKey(1)))
-    compiled = step.lower(state, data).compile()
-    cost = compiled.cost_analysis()
+    lowered = step.lower(state, data)
+    # Pre-optimisation HLO cost: on GPU the compiled module's convolutions and GEMMs are library custom calls
+    # whose FLOPs XLA's post-optimisation analysis does not count.
+    cost = lowered.cost_analysis()
     cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+    lowered.compile()
     flops = float(cost.get("flops", float("nan"))) if cost else float("nan")
     holder = {"s": state}
 
@@ -102,6 +105,7 @@ def main():
     p.add_argument("--iters", type=int, default=20)
     p.add_argument("--presets", nargs="+", default=["dit_release", "dit_paper"])
     p.add_argument("--out", type=Path, default=None, help="write the markdown table here")
+    p.add_argument("--no-aug-case", action="store_true", help="skip the row with on-device augmentation")
     p.add_argument("--case", nargs="+", default=None, help=argparse.SUPPRESS)  # internal: one isolated case
     a = p.parse_args()
     if a.case:
@@ -116,8 +120,9 @@ def main():
     me = Path(__file__)
     common = ["--batch", str(a.batch), "--iters", str(a.iters)] + (["--reference", a.reference] if a.reference else [])
     peak = run_isolated(me, common + ["--case", "peak"]).get("bf16_tflops", float("nan"))
-    cases = [["ours", "dit_release", "f32", "noaug"], ["ours", "dit_release", "bf16", "noaug"],
-             ["ours", "dit_release", "bf16", "aug"]]
+    cases = [["ours", "dit_release", "f32", "noaug"], ["ours", "dit_release", "bf16", "noaug"]]
+    if not a.no_aug_case:
+        cases.append(["ours", "dit_release", "bf16", "aug"])
     cases += [["ours", pr, "bf16", "noaug"] for pr in a.presets if pr != "dit_release"]
     if a.reference:
         cases += [["ref", "f32"], ["ref", "bf16"], ["ref", "bf16_compile"]]

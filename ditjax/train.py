@@ -46,6 +46,7 @@ class TrainConfig:
     eval_every: int = 0             # 0 disables periodic evaluation
     eval_episodes: int = 16
     keep_checkpoints: int = 2
+    max_minutes: float = 0.0        # stop (after saving) once this much wall time has passed; 0: no limit
 
 
 @jax.tree_util.register_dataclass
@@ -247,6 +248,7 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     bar = _progress(start, cfg.steps, progress)
     batches = iterate(dataset, cfg.batch_size, cfg.seed, start, prefetch=2)  # this process's rows
     pending, t_last, ran = None, time.perf_counter(), 0
+    deadline = time.perf_counter() + 60 * cfg.max_minutes if cfg.max_minutes > 0 else float("inf")
     with _StopFlag() as stop:
         try:
             for step in range(start, cfg.steps):
@@ -276,6 +278,9 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
                     print(f"\nsignal {stop.signum}: saving at step {done} and stopping")
                     break
                 if max_steps_this_run is not None and ran >= max_steps_this_run:
+                    break
+                if time.perf_counter() > deadline:
+                    print(f"\ntime budget of {cfg.max_minutes} min reached: saving at step {done} and stopping")
                     break
             if pending is not None:
                 host = finish_step(*pending)
