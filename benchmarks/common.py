@@ -89,8 +89,11 @@ def build_reference_agent(ref_path: str, cfg_kwargs: dict | None = None):
 
 def run_isolated(script: Path, args: list[str], timeout: int = 900) -> dict:
     """Run one benchmark case in a fresh process (clean peak-memory counters); returns its RESULT json."""
-    proc = subprocess.run([sys.executable, str(script)] + args, capture_output=True, text=True, timeout=timeout,
-                          env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    try:
+        proc = subprocess.run([sys.executable, str(script)] + args, capture_output=True, text=True, timeout=timeout,
+                              env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    except subprocess.TimeoutExpired:
+        return {"error": f"timed out after {timeout} s", "args": args}
     lines = [l for l in proc.stdout.splitlines() if l.startswith("RESULT ")]
     if proc.returncode != 0 or not lines:
         return {"error": (proc.stderr or proc.stdout)[-1500:], "args": args}

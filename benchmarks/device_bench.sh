@@ -29,11 +29,11 @@ run() {  # name, timeout (s), command...
 for s in $steps; do
   case $s in
     env) run env 60 python -c "import jax, mujoco, optax, importlib.util as u; from mujoco import mjx; print(jax.__version__, jax.devices(), mujoco.__version__, 'cv2:', u.find_spec('cv2') is not None, 'PIL:', u.find_spec('PIL') is not None)" ;;
-    render) run render 100 python benchmarks/render.py --worlds 1 64 1024 --out "$OUT/render.md" && cat "$OUT/render.md" >> "$md" ;;
-    train) run train 330 python benchmarks/train_step.py --iters 10 --no-aug-case --reference "$REF" --out "$OUT/train_step.md" && cat "$OUT/train_step.md" >> "$md" ;;
-    latency) run latency 150 python benchmarks/latency.py --iters 100 --reference "$REF" --out "$OUT/latency.md" && cat "$OUT/latency.md" >> "$md" ;;
-    parity) run parity 90 python benchmarks/parity_dit_policy.py --reference "$REF" --device cuda --out "$OUT/parity.md" && cat "$OUT/parity.md" >> "$md" ;;
-    rollout) run rollout 170 python benchmarks/rollout.py --worlds 1 64 1024 --steps 10 --out "$OUT/rollout.md" && cat "$OUT/rollout.md" >> "$md" ;;
+    render) run render 90 python benchmarks/render.py --worlds 1 64 1024 --out "$OUT/render.md"; cat "$OUT/render.md" >> "$md" 2>/dev/null ;;
+    train) run train 330 python benchmarks/train_step.py --iters 10 --no-aug-case --case-timeout 100 --reference "$REF" --out "$OUT/train_step.md"; cat "$OUT/train_step.md" >> "$md" 2>/dev/null ;;
+    latency) run latency 150 python benchmarks/latency.py --iters 100 --reference "$REF" --out "$OUT/latency.md"; cat "$OUT/latency.md" >> "$md" 2>/dev/null ;;
+    parity) run parity 90 python benchmarks/parity_dit_policy.py --reference "$REF" --device cuda --out "$OUT/parity.md"; cat "$OUT/parity.md" >> "$md" 2>/dev/null ;;
+    rollout) run rollout 150 python benchmarks/rollout.py --worlds 1 64 1024 --steps 10 --out "$OUT/rollout.md"; cat "$OUT/rollout.md" >> "$md" 2>/dev/null ;;
     *) echo "unknown step $s" ;;
   esac
 done

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -106,6 +107,7 @@ def main():
     p.add_argument("--presets", nargs="+", default=["dit_release", "dit_paper"])
     p.add_argument("--out", type=Path, default=None, help="write the markdown table here")
     p.add_argument("--no-aug-case", action="store_true", help="skip the row with on-device augmentation")
+    p.add_argument("--case-timeout", type=int, default=240, help="seconds allowed per isolated case")
     p.add_argument("--case", nargs="+", default=None, help=argparse.SUPPRESS)  # internal: one isolated case
     a = p.parse_args()
     if a.case:
@@ -123,16 +125,22 @@ def main():
     cases = [["ours", "dit_release", "f32", "noaug"], ["ours", "dit_release", "bf16", "noaug"]]
     if not a.no_aug_case:
         cases.append(["ours", "dit_release", "bf16", "aug"])
-    cases += [["ours", pr, "bf16", "noaug"] for pr in a.presets if pr != "dit_release"]
     if a.reference:
-        cases += [["ref", "f32"], ["ref", "bf16"], ["ref", "bf16_compile"]]
+        cases += [["ref", "bf16_compile"], ["ref", "bf16"], ["ref", "f32"]]
+    cases += [["ours", pr, "bf16", "noaug"] for pr in a.presets if pr != "dit_release"]  # last: optional
     rows = []
     for c in cases:
-        r = run_isolated(me, common + ["--case"] + c)
+        t0 = time.perf_counter()
+        r = run_isolated(me, common + ["--case"] + c, timeout=a.case_timeout)
+        r["case_s"] = time.perf_counter() - t0
         if "gflop" in r:
             r["mfu"] = r["gflop"] * 1e9 / (r["ms"] / 1e3) / (peak * 1e12)
         rows.append(r)
         print(r, flush=True)
+        write_table(rows, peak, a.out)  # after every case, so a time limit keeps what finished
+
+
+def write_table(rows, peak, out):
     best_ref = min((r["ms"] for r in rows if r.get("impl") == "reference" and "ms" in r), default=None)
     for r in rows:
         if best_ref and "ms" in r:
@@ -146,9 +154,8 @@ def main():
     header = f"Device: {device_name()}; measured bf16 matmul peak {peak:.0f} TFLOP/s (8192^3, jax)\n\n"
     text = header + table + ("\n\nErrors:\n" + "\n".join(str(e) for e in errors) if errors else "")
     print(text)
-    if a.out:
-        a.out.write_text(text + "\n")
-
+    if out:
+        out.write_text(text + "\n")
 
 if __name__ == "__main__":
     main()

@@ -298,18 +298,36 @@ def _rollout_fn(env, expert):
     return jax.jit(jax.vmap(one))
 
 
-def run_episodes(env, keys, expert: Expert | None = None):
-    """Runs the expert on `len(keys)` episodes in one jitted, vmapped lax.scan.
+# XLA:CPU (jaxlib 0.10.2) was seen to stall, all worker threads idle, when this rollout ran 200
+# worlds in one call while 50 ran fine; on CPU the batch is therefore cut into chunks of this size
+# (padded, so one compiled shape serves every chunk). Accelerators take the whole batch at once.
+CPU_MAX_BATCH = 50
+
+
+def run_episodes(env, keys, expert: Expert | None = None, *, max_batch: int | None = None):
+    """Runs the expert on `len(keys)` episodes in one jitted, vmapped lax.scan (per chunk).
 
     Returns (traj, success f32[B]); traj holds per-step "images" {cam: uint8[B,T,H,W,3]},
     "proprio" f32[B,T,P] and "actions" f32[B,T,A] (observation at t and the action taken at t),
     "reward"/"progress" f32[B,T] (after the action), and per-episode "diverged", "instruction".
+    `max_batch` bounds the worlds per call (default: all, or CPU_MAX_BATCH on CPU).
     """
     cache = env.__dict__.setdefault("_expert_rollouts", {})
-    if expert is None:
-        if "default" not in cache:
-            cache["default"] = _rollout_fn(env, make_expert(env))
-        fn = cache["default"]
-    else:
-        fn = cache.setdefault(id(expert), _rollout_fn(env, expert))
-    return fn(keys)
+    name = "default" if expert is None else id(expert)
+    if name not in cache:
+        cache[name] = _rollout_fn(env, expert if expert is not None else make_expert(env))
+    fn = cache[name]
+    n = keys.shape[0]
+    if max_batch is None:
+        max_batch = CPU_MAX_BATCH if jax.default_backend() == "cpu" else n
+    if n <= max_batch:
+        return fn(keys)
+    parts = []
+    for start in range(0, n, max_batch):
+        chunk = keys[start:start + max_batch]
+        pad = max_batch - chunk.shape[0]
+        if pad:
+            chunk = jnp.concatenate([chunk, jnp.broadcast_to(chunk[-1:], (pad,) + chunk.shape[1:])])
+        out = fn(chunk)
+        parts.append(jax.tree_util.tree_map(lambda x: x[:max_batch - pad], out))
+    return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)

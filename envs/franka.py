@@ -251,9 +251,21 @@ class FrankaEnv(core.Env):
         """The actuator targets the controller sends for `action` from `data` (used by `step`)."""
         return twist_to_ctrl(self.kinematics, data.qpos[:7], data.ctrl, action, self.control_dt)
 
+    def _extra_metrics(self, data) -> dict:
+        """Task metrics beyond progress/stage (str -> f32[]); the same keys at reset and step."""
+        return {}
+
+    def reset(self, key) -> core.EnvState:
+        state = super().reset(key)
+        extra = {k: jnp.zeros_like(v) for k, v in self._extra_metrics(state.data).items()}
+        return state.replace(metrics=dict(state.metrics, **extra))
+
     def step(self, state: core.EnvState, action) -> core.EnvState:
         ctrl = self.joint_targets(state.data, action)
-        return super().step(state, ctrl)
+        new = super().step(state, ctrl)
+        ok = ~new.info["diverged"]
+        extra = {k: jnp.where(ok, v, 0.0).astype(jnp.float32) for k, v in self._extra_metrics(new.data).items()}
+        return new.replace(metrics=dict(new.metrics, **extra))
 
     def _ctrl(self, ctrl_9):
         # `step` passes the DLS controller's joint targets, so the base step applies them as they are.
