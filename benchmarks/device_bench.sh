@@ -33,7 +33,7 @@ for s in $steps; do
     train) run train 330 python benchmarks/train_step.py --iters 10 --no-aug-case --case-timeout 100 --reference "$REF" --out "$OUT/train_step.md"; cat "$OUT/train_step.md" >> "$md" 2>/dev/null ;;
     latency) run latency 150 python benchmarks/latency.py --iters 100 --reference "$REF" --out "$OUT/latency.md"; cat "$OUT/latency.md" >> "$md" 2>/dev/null ;;
     parity) run parity 90 python benchmarks/parity_dit_policy.py --reference "$REF" --device cuda --out "$OUT/parity.md"; cat "$OUT/parity.md" >> "$md" 2>/dev/null ;;
-    rollout) run rollout 150 python benchmarks/rollout.py --worlds 1 64 1024 --steps 10 --out "$OUT/rollout.md"; cat "$OUT/rollout.md" >> "$md" 2>/dev/null ;;
+    rollout) run rollout 125 python benchmarks/rollout.py --worlds 1 64 1024 --steps 10 --out "$OUT/rollout.md"; cat "$OUT/rollout.md" >> "$md" 2>/dev/null ;;
     *) echo "unknown step $s" ;;
   esac
 done
