@@ -10,6 +10,7 @@ import envs
 from envs import aloha
 from envs.tasks import insertion, transfer_cube
 
+ALOHA_TASKS = ("aloha_transfer_cube", "aloha_insertion")
 BATCH = 8
 SETTLE_STEPS = 10
 # MJX runs in float32 and C MuJoCo in float64 with the same solver settings; over 50 control steps
@@ -18,7 +19,7 @@ SETTLE_STEPS = 10
 MJX_VS_C_ATOL = 1e-4
 
 
-@pytest.fixture(scope="module", params=envs.TASKS)
+@pytest.fixture(scope="module", params=ALOHA_TASKS)
 def task(request):
     """One env per task with its batched reset/step compiled once and shared by every test."""
     env = envs.make(request.param, cameras=())
@@ -34,7 +35,7 @@ def task(request):
 
 
 def test_registry_and_errors():
-    assert set(envs.TASKS) == {"aloha_transfer_cube", "aloha_insertion"}
+    assert set(ALOHA_TASKS) <= set(envs.TASKS)
     with pytest.raises(ValueError, match="unknown task"):
         envs.make("aloha_nope", cameras=())
     with pytest.raises(ValueError, match="unknown camera"):

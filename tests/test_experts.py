@@ -7,11 +7,12 @@ import pytest
 import envs
 from envs import aloha, experts
 
+ALOHA_TASKS = ("aloha_transfer_cube", "aloha_insertion")
 SEEDS = 200
 MIN_SUCCESS = 0.95
 
 
-@pytest.fixture(scope="module", params=envs.TASKS)
+@pytest.fixture(scope="module", params=ALOHA_TASKS)
 def rollout(request):
     env = envs.make(request.param, cameras=())
     keys = jax.random.split(jax.random.PRNGKey(2024), SEEDS)
