@@ -1,0 +1,178 @@
+"""Extra ALOHA tasks (aloha_pick_place): jit/vmap, reset layout, MJX vs MuJoCo C, NaN isolation,
+the language-grounded success rule, and the scripted expert's success rate."""
+
+import time
+
+import jax
+import jax.numpy as jnp
+import mujoco
+import numpy as np
+import pytest
+
+from envs import aloha, experts
+from envs.experts_aloha_extra import make_pick_place_expert
+from envs.tasks import pick_place
+from envs.tasks.pick_place import PickPlace
+
+BATCH = 4
+SETTLE_STEPS = 10
+MJX_VS_C_ATOL = 1e-4        # float32 MJX vs float64 C over 50 control steps (as tests/test_envs.py)
+EXPERT_SEEDS = 200
+MIN_SUCCESS = 0.9
+
+
+@pytest.fixture(scope="module")
+def pp():
+    env = PickPlace(cameras=())
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(env.step))
+    state0 = reset(jax.random.split(jax.random.PRNGKey(0), BATCH))
+    hold = jax.vmap(aloha.qpos_to_proprio)(state0.data.qpos)
+    state = state0
+    for _ in range(SETTLE_STEPS):
+        state = step(state, hold)
+    return {"env": env, "reset": reset, "step": step, "state0": state0, "settled": state, "hold": hold}
+
+
+def test_instructions_name_one_object_and_one_receptacle():
+    env_cls = PickPlace
+    assert len(env_cls.instructions) == len(pick_place.TEMPLATES) * 4
+    for t in range(len(pick_place.TEMPLATES)):
+        for o, obj in enumerate(pick_place.OBJECTS):
+            for r, rec in enumerate(pick_place.RECEPTACLES):
+                i = pick_place.instruction_index(t, o, r)
+                text = env_cls.instructions[i]
+                assert obj in text and rec in text
+                assert all(x not in text for x in pick_place.OBJECTS + pick_place.RECEPTACLES if x not in (obj, rec))
+                assert tuple(int(v) for v in pick_place.decode_instruction(i)) == (o, r)
+
+
+def test_reset_and_step_shapes_finite(pp):
+    env, state0, state = pp["env"], pp["state0"], pp["settled"]
+    assert env.action_dim == env.proprio_dim == 14 and env.robot == "aloha" and env.cameras == ()
+    for s in (state0, state):
+        assert s.obs["proprio"].shape == (BATCH, 14) and s.obs["proprio"].dtype == jnp.float32
+        assert s.reward.shape == s.done.shape == s.success.shape == s.metrics["progress"].shape == (BATCH,)
+        assert s.data.qpos.shape == (BATCH, env.mj_model.nq)
+        assert np.all(np.isfinite(np.asarray(s.data.qpos))) and np.all(np.isfinite(np.asarray(s.data.qvel)))
+        assert np.all((np.asarray(s.success) >= 0) & (np.asarray(s.success) <= 1))
+    np.testing.assert_array_equal(np.asarray(state.info["step"]), SETTLE_STEPS)
+    assert not np.any(np.asarray(state.done)) and not np.any(np.asarray(state.success))
+    # Objects were spawned resting on the table: settling barely moves them.
+    np.testing.assert_allclose(np.asarray(state.data.qpos[:, 16:]), np.asarray(state0.data.qpos[:, 16:]), atol=3e-3)
+
+
+def test_reset_layout_is_random_and_matches_instruction(pp):
+    env, reset = pp["env"], pp["reset"]
+    sides, instr = [], []
+    for seed in range(3):
+        s = reset(jax.random.split(jax.random.PRNGKey(10 + seed), BATCH))
+        assert np.all(np.asarray(s.success) == 0) and np.all(np.asarray(s.metrics["progress"]) == 0)
+        objs = np.stack([np.asarray(jax.vmap(env.object_pos, (0, None))(s.data, i)) for i in range(2)], 1)
+        recs = np.stack([np.asarray(jax.vmap(env.receptacle_pos, (0, None))(s.data, i)) for i in range(2)], 1)
+        items = np.concatenate([objs, recs], 1)[..., :2]                   # [B, 4, 2]
+        x_sign = np.sign(items[..., 0])
+        assert np.all(x_sign == x_sign[:, :1]), "all items lie on one half of the table"
+        gaps = np.linalg.norm(items[:, :, None] - items[:, None], axis=-1) + 10 * np.eye(4)
+        assert gaps.min() > 0.1, "every item has its own cell"
+        np.testing.assert_allclose(objs[..., 2], np.broadcast_to(pick_place.OBJECT_HALF_Z, (BATCH, 2)), atol=1e-6)
+        obj, rec = pick_place.decode_instruction(np.asarray(s.info["instruction"]))
+        np.testing.assert_array_equal(np.asarray(s.data.userdata), np.stack([obj, rec], 1))
+        sides.append(x_sign[:, 0])
+        instr.append(np.asarray(s.info["instruction"]))
+    assert len(np.unique(np.concatenate(sides))) == 2 and len(np.unique(np.concatenate(instr))) > 3
+
+
+def _place(state, env, which, where, steps_fn, hold):
+    """Moves object `which[b]` to rest at the centre of receptacle `where[b]`, then steps 3 times."""
+    qpos = state.data.qpos
+    for b in range(BATCH):
+        adr = env.object_adr[int(which[b])]
+        rec = np.asarray(env.receptacle_pos(jax.tree_util.tree_map(lambda x: x[b], state.data), int(where[b])))
+        z = pick_place.OBJECT_HALF_Z[int(which[b])]
+        qpos = qpos.at[b, adr:adr + 7].set(jnp.array([rec[0], rec[1], z, 1.0, 0.0, 0.0, 0.0]))
+    s = state.replace(data=state.data.replace(qpos=qpos, qvel=jnp.zeros_like(state.data.qvel)))
+    for _ in range(3):
+        s = steps_fn(s, hold)
+    return s
+
+
+def test_success_rule_is_language_grounded(pp):
+    """Named object in named receptacle: 1. Wrong object in named receptacle, or named object in the
+    other receptacle: 0."""
+    env, state, step, hold = pp["env"], pp["settled"], pp["step"], pp["hold"]
+    obj, rec = (np.asarray(v) for v in pick_place.decode_instruction(np.asarray(state.info["instruction"])))
+    right = _place(state, env, obj, rec, step, hold)
+    np.testing.assert_array_equal(np.asarray(right.success), 1.0)
+    np.testing.assert_allclose(np.asarray(right.metrics["progress"]), 1.0)
+    wrong_object = _place(state, env, 1 - obj, rec, step, hold)
+    np.testing.assert_array_equal(np.asarray(wrong_object.success), 0.0)
+    wrong_receptacle = _place(state, env, obj, 1 - rec, step, hold)
+    np.testing.assert_array_equal(np.asarray(wrong_receptacle.success), 0.0)
+    assert np.all(np.asarray(wrong_object.metrics["progress"]) < 0.5)
+
+
+def test_mjx_step_matches_mujoco_c(pp):
+    env, step, state = pp["env"], pp["step"], pp["settled"]
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    w = 0
+    d.qpos[:] = np.asarray(state.data.qpos[w], np.float64)
+    d.qvel[:] = np.asarray(state.data.qvel[w], np.float64)
+    d.qacc_warmstart[:] = np.asarray(state.data.qacc_warmstart[w], np.float64)
+    d.mocap_pos[:] = np.asarray(state.data.mocap_pos[w], np.float64)
+    d.userdata[:] = np.asarray(state.data.userdata[w], np.float64)
+    d.time = float(state.data.time[w])
+    base = np.asarray(pp["hold"][w])
+    s = state
+    for k in range(50):
+        action = base.copy()
+        action[[0, 1, 2, 7, 8, 9]] += 0.3 * np.sin(0.1 * k) * np.array([1, 0.5, -0.5, -1, 0.5, -0.5])
+        action[[6, 13]] = 0.5 + 0.5 * np.sin(0.2 * k)
+        s = step(s, jnp.broadcast_to(jnp.asarray(action, jnp.float32), (BATCH, 14)))
+        d.ctrl[:] = np.asarray(env._ctrl(jnp.asarray(action, jnp.float32)), np.float64)
+        for _ in range(env.n_substeps):
+            mujoco.mj_step(m, d)
+    assert np.abs(d.qpos[:16] - np.asarray(state.data.qpos[w, :16])).max() > 0.1
+    err = np.abs(np.asarray(s.data.qpos[w], np.float64) - d.qpos)
+    print(f"{env.name}: max |qpos_mjx - qpos_c| over 50 control steps = {err.max():.2e}")
+    assert err.max() < MJX_VS_C_ATOL, err
+
+
+def test_nan_in_one_world_is_isolated(pp):
+    step, state, hold = pp["step"], pp["settled"], pp["hold"]
+    bad = 2
+    dirty = state.replace(data=state.data.replace(qpos=state.data.qpos.at[bad, 2].set(jnp.nan)))
+    clean_s, dirty_s = state, dirty
+    for _ in range(3):
+        clean_s, dirty_s = step(clean_s, hold), step(dirty_s, hold)
+    others = np.arange(BATCH) != bad
+    for name, get in [("qpos", lambda s: s.data.qpos), ("qvel", lambda s: s.data.qvel),
+                      ("reward", lambda s: s.reward), ("success", lambda s: s.success), ("done", lambda s: s.done)]:
+        np.testing.assert_array_equal(np.asarray(get(dirty_s))[others], np.asarray(get(clean_s))[others], err_msg=name)
+    assert bool(dirty_s.info["diverged"][bad]) and bool(dirty_s.done[bad]) and float(dirty_s.success[bad]) == 0.0
+    for leaf in jax.tree_util.tree_leaves(dirty_s):
+        leaf = np.asarray(leaf)
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf[bad]))
+
+
+def test_pick_place_expert_success():
+    env = PickPlace(cameras=())
+    keys = jax.random.split(jax.random.PRNGKey(2024), EXPERT_SEEDS)
+    t0 = time.time()
+    traj, success = experts.run_episodes(env, keys, expert=make_pick_place_expert(env))
+    success = np.asarray(success)
+    rate = float(success.mean())
+    print(f"{env.name}: scripted expert success {rate:.3f} over {EXPERT_SEEDS} seeds in {time.time() - t0:.0f} s "
+          f"(failed seeds: {np.nonzero(success < 1)[0].tolist()})")
+    assert not np.any(np.asarray(traj["diverged"]))
+    assert rate >= MIN_SUCCESS, f"{env.name} expert success {rate:.3f} < {MIN_SUCCESS}"
+    acts = np.asarray(traj["actions"])
+    assert np.all(np.isfinite(acts)) and acts[..., [6, 13]].min() >= 0 and acts[..., [6, 13]].max() <= 1
+    # Both arms serve as the acting arm across seeds (the scene side is random).
+    moved = np.abs(acts[:, :, [0, 7]] - acts[:, :1, [0, 7]]).max(axis=1) > 0.1      # [B, 2] waist moved
+    assert moved[:, 0].any() and moved[:, 1].any() and not np.any(moved.all(axis=1))
+    prog = np.asarray(traj["progress"])
+    assert prog.min() >= 0 and prog.max() <= 1
+    np.testing.assert_allclose(prog[success == 1, -1], 1.0)
