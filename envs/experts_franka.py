@@ -28,6 +28,10 @@ from envs.experts import Expert
 OPEN, CLOSED = 0.0, 1.0          # gripper command (DROID convention)
 POS_GAIN = 6.0                   # 1/s, proportional gain on the end-effector position error
 ROT_GAIN = 5.0                   # 1/s, on the orientation error
+# The plan clock runs at full rate while the TCP is within LAG_OK of its target, at half rate up to
+# LAG_SLOW, and waits beyond: a slow joint configuration delays the plan instead of closing the
+# gripper in the air.
+LAG_OK, LAG_SLOW = 0.015, 0.04
 
 
 @dataclasses.dataclass(frozen=True)
@@ -41,7 +45,7 @@ class FrankaPlan:
     rel: jax.Array      # f32[K] weight of the hand-object anchor added to pos / yaw
     anchor: jax.Array   # f32[4] TCP minus object position (3) and hand minus object yaw (1)
     freeze: jax.Array   # f32[] step after which the anchor is held instead of following the state
-    t: jax.Array        # int32[] control step
+    t: jax.Array        # f32[] plan clock (control steps; slows down while the hand lags its target)
 
     def replace(self, **kw) -> "FrankaPlan":
         return dataclasses.replace(self, **kw)
@@ -110,10 +114,10 @@ def _make(env, build: Callable, held: Callable) -> Expert:
         wps, freeze = build(key, state)
         arr = {f: jnp.stack([jnp.asarray(w[f], jnp.float32) for w in wps]) for f in ("t", "pos", "yaw", "grip", "rel")}
         return FrankaPlan(times=arr["t"], pos=arr["pos"], yaw=arr["yaw"], grip=arr["grip"], rel=arr["rel"],
-                          anchor=live_anchor(state), freeze=jnp.asarray(freeze, jnp.float32), t=jnp.int32(0))
+                          anchor=live_anchor(state), freeze=jnp.asarray(freeze, jnp.float32), t=jnp.float32(0.0))
 
     def act(plan, state):
-        t = plan.t.astype(jnp.float32)
+        t = plan.t
         anchor = jnp.where(t < plan.freeze, live_anchor(state), plan.anchor)
         p_now, yaw_now, _ = _interp(plan, t, anchor)
         p_next, yaw_next, grip = _interp(plan, t + 1.0, anchor)
@@ -122,7 +126,9 @@ def _make(env, build: Callable, held: Callable) -> Expert:
         target_rot = franka.rot_z(yaw_next) @ jnp.asarray(franka.DOWN_ROT)
         ang = (yaw_next - yaw_now) / dt * jnp.array([0.0, 0.0, 1.0]) + ROT_GAIN * franka.rotation_error(rot, target_rot)
         action = franka.clip_action(jnp.concatenate([lin, ang, grip[None]]))
-        return action, plan.replace(anchor=anchor, t=plan.t + 1)
+        lag = jnp.linalg.norm(p_now - ee)
+        rate = jnp.where(lag < LAG_OK, 1.0, jnp.where(lag < LAG_SLOW, 0.5, 0.0))
+        return action, plan.replace(anchor=anchor, t=plan.t + rate)
 
     return Expert(init=init, act=act)
 

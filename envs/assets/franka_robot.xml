@@ -22,7 +22,10 @@
   <default>
     <geom contype="0" conaffinity="0" condim="3" rgba="0.92 0.93 0.93 1"/>
     <joint limited="true" armature="0.1" damping="1" axis="0 0 1" range="-2.8973 2.8973"/>
-    <!-- Joint-position servos (menagerie's gains); torque limits of the Panda (87 / 12 Nm). -->
+    <!-- Joint-position servos: menagerie's stiffness, lighter velocity gains (damping ratio ~0.6 with the
+         armature) and torque limits of 87 Nm (joints 1-4) and 30 Nm (5-7; the Panda's are 12): a PD servo
+         must spend kv * speed of torque to move at all, and with menagerie's kv the wrist could not turn
+         faster than 0.06 rad/s within 12 Nm. -->
     <general dyntype="none" biastype="affine" forcerange="-87 87"/>
     <default class="dark">
       <geom rgba="0.25 0.25 0.25 1"/>
@@ -112,16 +115,16 @@
   </worldbody>
 
   <actuator>
-    <general name="actuator1" joint="joint1" gainprm="4500" biasprm="0 -4500 -450" ctrlrange="-2.8973 2.8973"/>
-    <general name="actuator2" joint="joint2" gainprm="4500" biasprm="0 -4500 -450" ctrlrange="-1.7628 1.7628"/>
-    <general name="actuator3" joint="joint3" gainprm="3500" biasprm="0 -3500 -350" ctrlrange="-2.8973 2.8973"/>
-    <general name="actuator4" joint="joint4" gainprm="3500" biasprm="0 -3500 -350" ctrlrange="-3.0718 -0.0698"/>
-    <general name="actuator5" joint="joint5" gainprm="2000" biasprm="0 -2000 -200" ctrlrange="-2.8973 2.8973"
-             forcerange="-12 12"/>
-    <general name="actuator6" joint="joint6" gainprm="2000" biasprm="0 -2000 -200" ctrlrange="-0.0175 3.7525"
-             forcerange="-12 12"/>
-    <general name="actuator7" joint="joint7" gainprm="2000" biasprm="0 -2000 -200" ctrlrange="-2.8973 2.8973"
-             forcerange="-12 12"/>
+    <general name="actuator1" joint="joint1" gainprm="4500" biasprm="0 -4500 -80" ctrlrange="-2.8973 2.8973"/>
+    <general name="actuator2" joint="joint2" gainprm="4500" biasprm="0 -4500 -80" ctrlrange="-1.7628 1.7628"/>
+    <general name="actuator3" joint="joint3" gainprm="3500" biasprm="0 -3500 -60" ctrlrange="-2.8973 2.8973"/>
+    <general name="actuator4" joint="joint4" gainprm="3500" biasprm="0 -3500 -60" ctrlrange="-3.0718 -0.0698"/>
+    <general name="actuator5" joint="joint5" gainprm="2000" biasprm="0 -2000 -20" ctrlrange="-2.8973 2.8973"
+             forcerange="-30 30"/>
+    <general name="actuator6" joint="joint6" gainprm="2000" biasprm="0 -2000 -20" ctrlrange="-0.0175 3.7525"
+             forcerange="-30 30"/>
+    <general name="actuator7" joint="joint7" gainprm="2000" biasprm="0 -2000 -20" ctrlrange="-2.8973 2.8973"
+             forcerange="-30 30"/>
     <general name="finger_left" class="finger" joint="finger_left"/>
     <general name="finger_right" class="finger" joint="finger_right"/>
   </actuator>
