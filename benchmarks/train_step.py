@@ -122,11 +122,11 @@ def main():
     me = Path(__file__)
     common = ["--batch", str(a.batch), "--iters", str(a.iters)] + (["--reference", a.reference] if a.reference else [])
     peak = run_isolated(me, common + ["--case", "peak"]).get("bf16_tflops", float("nan"))
-    cases = [["ours", "dit_release", "f32", "noaug"], ["ours", "dit_release", "bf16", "noaug"]]
+    # Most wanted first, so a time limit still leaves the headline comparison.
+    cases = [["ours", "dit_release", "bf16", "noaug"]] + ([["ref", "bf16_compile"]] if a.reference else [])
+    cases += [["ours", "dit_release", "f32", "noaug"]] + ([["ref", "bf16"], ["ref", "f32"]] if a.reference else [])
     if not a.no_aug_case:
         cases.append(["ours", "dit_release", "bf16", "aug"])
-    if a.reference:
-        cases += [["ref", "bf16_compile"], ["ref", "bf16"], ["ref", "f32"]]
     cases += [["ours", pr, "bf16", "noaug"] for pr in a.presets if pr != "dit_release"]  # last: optional
     rows = []
     for c in cases:
