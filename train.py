@@ -20,10 +20,10 @@ from pathlib import Path
 DEFAULT_TASK = "aloha_transfer_cube"
 DEFAULT_DATA = Path("data/default_aloha_transfer_cube")
 DEFAULT_EPISODES = 12
-DEFAULT_CAMERAS = ("cam_high", "cam_left_wrist", "cam_right_wrist")
+DEFAULT_CAMERAS = ("cam_high", "cam_right_wrist")
 DEFAULT_IMAGE_SIZE = (64, 64)
-DEFAULT_STEPS = 1500
-DEFAULT_BATCH = 32
+DEFAULT_STEPS = 500
+DEFAULT_BATCH = 16
 
 
 def parse_args(argv=None):
@@ -140,7 +140,8 @@ def main(argv=None):
 
     tr_kwargs = {"seed": args.seed}
     if builtin:
-        tr_kwargs.update(steps=DEFAULT_STEPS, batch_size=DEFAULT_BATCH, warmup_steps=100, save_every=500, lr=1e-3)
+        tr_kwargs.update(steps=DEFAULT_STEPS, batch_size=DEFAULT_BATCH, warmup_steps=50, save_every=250, lr=1e-3,
+                         log_every=10)
     for name, value in (("steps", args.steps), ("batch_size", args.batch_size), ("lr", args.lr),
                         ("ema", args.ema), ("save_every", args.save_every), ("log_every", args.log_every),
                         ("eval_every", args.eval_every), ("eval_episodes", args.eval_episodes),
