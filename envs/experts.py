@@ -266,7 +266,19 @@ def _insertion_expert(env) -> Expert:
     return _make(env, build, anchor)
 
 
-_EXPERTS = {"aloha_transfer_cube": _transfer_cube_expert, "aloha_insertion": _insertion_expert}
+def _extra_expert(module: str, maker: str):
+    """Experts defined in other modules, imported on use (they build on this module's helpers)."""
+    def make(env) -> Expert:
+        import importlib
+        return getattr(importlib.import_module(module), maker)(env)
+    return make
+
+
+_EXPERTS = {"aloha_transfer_cube": _transfer_cube_expert, "aloha_insertion": _insertion_expert,
+            "aloha_pick_place": _extra_expert("envs.experts_aloha_extra", "make_pick_place_expert"),
+            "aloha_pen_uncap": _extra_expert("envs.experts_aloha_extra", "make_pen_uncap_expert"),
+            "franka_toast": _extra_expert("envs.experts_franka", "make_franka_expert"),
+            "franka_wipe": _extra_expert("envs.experts_franka", "make_franka_expert")}
 
 
 def make_expert(env) -> Expert:

@@ -178,10 +178,11 @@ def test_parity_task_scene(task):
     import envs
     env = envs.make(task, cameras=())
     model = env.mj_model
-    state = jax.jit(env.reset)(jax.random.key(1))
-    d = mjx.get_data(model, state.data)
+    # The scene as the MJCF places it (MuJoCo C forward kinematics): no JAX reset to compile per task.
+    d = mujoco.MjData(model)
+    mujoco.mj_forward(model, d)
     cams = tuple(model.camera(i).name for i in range(model.ncam))
-    frames = jax.jit(render.make_renderer(model, cams, 64, 64, depth=True, segmentation=True))(state.data)
+    frames = render.make_renderer(model, cams, 64, 64, depth=True, segmentation=True)(d)
     ref_seg, ref_depth = _reference(model, [d], cams, 64, 64)
     _parity(task, np.asarray(frames.seg), np.asarray(frames.depth), ref_seg[0], ref_depth[0], cams)
 
