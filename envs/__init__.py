@@ -11,11 +11,11 @@ TASKS = tuple(_REGISTRY)
 ALL_CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
 
 
-def make(name: str, cameras: tuple = ALL_CAMERAS, image_size=(128, 128)) -> Env:
-    """Builds task `name` (see `envs.TASKS`); `cameras=()` gives state-only observations."""
+def make(name: str, cameras: tuple | None = None, image_size=(128, 128)) -> Env:
+    """Builds task `name` (see `envs.TASKS`); cameras=None: all the task's cameras; `cameras=()`: state only."""
     if name not in _REGISTRY:
         raise ValueError(f"unknown task {name!r}; registered tasks: {TASKS}")
-    cameras = tuple(cameras)
+    cameras = tuple(getattr(_REGISTRY[name], "default_cameras", ALL_CAMERAS) if cameras is None else cameras)
     factory = None
     if cameras:
         try:

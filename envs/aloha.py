@@ -216,19 +216,6 @@ class AlohaEnv(core.Env):
         self.ctrl_lo = jnp.asarray(m.actuator_ctrlrange[:, 0], jnp.float32)
         self.ctrl_hi = jnp.asarray(m.actuator_ctrlrange[:, 1], jnp.float32)
 
-    def geom_id(self, name: str) -> int:
-        return self.mj_model.geom(name).id
-
-    def body_qpos_adr(self, joint_name: str) -> int:
-        return int(self.mj_model.jnt_qposadr[self.mj_model.joint(joint_name).id])
-
-    def touching(self, data, geoms_a, geoms_b) -> jax.Array:
-        """True when any geom of `geoms_a` is in contact (penetration < 0) with any of `geoms_b`."""
-        geom, dist = core.contact_arrays(data)
-        a = jnp.isin(geom[:, 0], jnp.array(geoms_a)) & jnp.isin(geom[:, 1], jnp.array(geoms_b))
-        b = jnp.isin(geom[:, 1], jnp.array(geoms_a)) & jnp.isin(geom[:, 0], jnp.array(geoms_b))
-        return jnp.any((a | b) & (dist < 0))
-
     def ee_pos(self, data, arm: str):
         return data.site_xpos[self.ee_site[arm]]
 

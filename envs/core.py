@@ -94,6 +94,21 @@ class Env:
             h, w = self.image_size
             self._renderer = renderer_factory(mj_model, self.cameras, h, w)
 
+    # ------------------------------------------------------------------ helpers for tasks
+    def geom_id(self, name: str) -> int:
+        return self.mj_model.geom(name).id
+
+    def qpos_adr(self, joint_name: str) -> int:
+        """Start of a joint's entries in qpos (e.g. a free joint's position then quaternion)."""
+        return int(self.mj_model.jnt_qposadr[self.mj_model.joint(joint_name).id])
+
+    def touching(self, data, geoms_a, geoms_b) -> jax.Array:
+        """True when any geom of `geoms_a` is in contact (penetration < 0) with any of `geoms_b`."""
+        geom, dist = contact_arrays(data)
+        a = jnp.isin(geom[:, 0], jnp.array(geoms_a)) & jnp.isin(geom[:, 1], jnp.array(geoms_b))
+        b = jnp.isin(geom[:, 1], jnp.array(geoms_a)) & jnp.isin(geom[:, 0], jnp.array(geoms_b))
+        return jnp.any((a | b) & (dist < 0))
+
     # ------------------------------------------------------------------ subclass hooks
     def _reset_data(self, key, data):
         raise NotImplementedError

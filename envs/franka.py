@@ -218,19 +218,6 @@ class FrankaEnv(core.Env):
         self.table_geom = [m.geom("table").id]
 
     # ------------------------------------------------------------------ helpers for tasks
-    def geom_id(self, name: str) -> int:
-        return self.mj_model.geom(name).id
-
-    def qpos_adr(self, joint_name: str) -> int:
-        return int(self.mj_model.jnt_qposadr[self.mj_model.joint(joint_name).id])
-
-    def touching(self, data, geoms_a, geoms_b) -> jax.Array:
-        """True when any geom of `geoms_a` is in contact (penetration < 0) with any of `geoms_b`."""
-        geom, dist = core.contact_arrays(data)
-        a = jnp.isin(geom[:, 0], jnp.array(geoms_a)) & jnp.isin(geom[:, 1], jnp.array(geoms_b))
-        b = jnp.isin(geom[:, 1], jnp.array(geoms_a)) & jnp.isin(geom[:, 0], jnp.array(geoms_b))
-        return jnp.any((a | b) & (dist < 0))
-
     def grasping(self, data, geoms) -> jax.Array:
         """Both finger pads touch one of `geoms`."""
         return (self.touching(data, self.pad_geoms[:1], geoms) & self.touching(data, self.pad_geoms[1:], geoms))

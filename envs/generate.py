@@ -33,14 +33,14 @@ def _chunk_size(env, episodes: int) -> int:
     return int(max(1, min(episodes, _CHUNK_IMAGE_BYTES // per_episode)))
 
 
-def generate(task: str, episodes: int, out: str, *, cameras=envs.ALL_CAMERAS, image_size=(128, 128),
+def generate(task: str, episodes: int, out: str, *, cameras=None, image_size=(128, 128),
              seed: int = 0, chunk: int | None = None, max_attempts_factor: float = 3.0) -> dict:
     """Writes `episodes` successful expert episodes of `task` to `out`; returns a summary dict."""
     from ditjax.data import Episode, episode_path, write_episode
 
     if episodes < 1:
         raise ValueError(f"--episodes must be >= 1, got {episodes}")
-    env = envs.make(task, cameras=tuple(cameras), image_size=tuple(image_size))
+    env = envs.make(task, cameras=None if cameras is None else tuple(cameras), image_size=tuple(image_size))
     os.makedirs(out, exist_ok=True)
     existing = [f for f in os.listdir(out) if f.endswith(".mcap")]
     if existing:
@@ -87,13 +87,14 @@ def main(argv=None) -> int:
     parser.add_argument("--task", required=True, choices=envs.TASKS)
     parser.add_argument("--episodes", type=int, default=50)
     parser.add_argument("--out", required=True, help="dataset folder (must not hold episodes yet)")
-    parser.add_argument("--cameras", nargs="*", default=list(envs.ALL_CAMERAS),
-                        help="cameras to record (none: state-only episodes)")
+    parser.add_argument("--cameras", nargs="*", default=None,
+                        help="cameras to record (default: all the task's; the flag alone: state-only episodes)")
     parser.add_argument("--image-size", nargs=2, type=int, default=(128, 128), metavar=("H", "W"))
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--chunk", type=int, default=None, help="episodes per batched call (default: by memory)")
     args = parser.parse_args(argv)
-    summary = generate(args.task, args.episodes, args.out, cameras=tuple(args.cameras),
+    summary = generate(args.task, args.episodes, args.out,
+                       cameras=None if args.cameras is None else tuple(args.cameras),
                        image_size=tuple(args.image_size), seed=args.seed, chunk=args.chunk)
     print(f"wrote {summary['written']} episodes to {args.out} "
           f"(expert success {summary['success_rate']:.3f} over {summary['attempted']} attempts)")

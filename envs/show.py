@@ -32,7 +32,7 @@ def main(argv=None) -> None:
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
 
-    env = envs.make(args.task, cameras=envs.ALL_CAMERAS, image_size=(args.size, args.size))
+    env = envs.make(args.task, image_size=(args.size, args.size))
     state = jax.jit(env.reset)(jax.random.key(args.seed))
     sheet = contact_sheet({cam: state.obs["images"][cam] for cam in env.cameras})
     out = os.path.abspath(args.out)

@@ -27,8 +27,8 @@ class Insertion(aloha.AlohaEnv):
 
     def __init__(self, **kw):
         super().__init__(**kw)
-        self.peg_adr = self.body_qpos_adr("red_peg_joint")
-        self.socket_adr = self.body_qpos_adr("blue_socket_joint")
+        self.peg_adr = self.qpos_adr("red_peg_joint")
+        self.socket_adr = self.qpos_adr("blue_socket_joint")
         self.peg_geom = [self.geom_id("red_peg")]
         self.socket_geoms = [self.geom_id(f"socket-{i}") for i in range(1, 5)]
         self.pin_geom = [self.geom_id("pin")]

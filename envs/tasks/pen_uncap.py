@@ -27,8 +27,8 @@ class PenUncap(aloha.AlohaEnv):
 
     def __init__(self, **kw):
         super().__init__(**kw)
-        self.pen_adr = self.body_qpos_adr("pen_joint")
-        self.cap_adr = self.body_qpos_adr("cap_slide")
+        self.pen_adr = self.qpos_adr("pen_joint")
+        self.cap_adr = self.qpos_adr("cap_slide")
         self.cap_body = self.mj_model.body("cap").id
         self.barrel_geom = [self.geom_id("barrel")]
         self.cap_geom = [self.geom_id("cap")]

@@ -52,7 +52,7 @@ class PickPlace(aloha.AlohaEnv):
 
     def __init__(self, **kw):
         super().__init__(**kw)
-        self.object_adr = tuple(self.body_qpos_adr(f"{o}_joint") for o in OBJECTS)
+        self.object_adr = tuple(self.qpos_adr(f"{o}_joint") for o in OBJECTS)
         self.object_geoms = tuple([self.geom_id(o)] for o in OBJECTS)
         self.pads = [self.geom_id(f"{a}/{p}") for a in aloha.ARMS for p in ("left_pad", "right_pad")]
         self.receptacle_mocap = tuple(int(self.mj_model.body(r).mocapid[0]) for r in RECEPTACLES)

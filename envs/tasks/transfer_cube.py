@@ -24,7 +24,7 @@ class TransferCube(aloha.AlohaEnv):
 
     def __init__(self, **kw):
         super().__init__(**kw)
-        self.cube_adr = self.body_qpos_adr("red_box_joint")
+        self.cube_adr = self.qpos_adr("red_box_joint")
         self.cube_geom = [self.geom_id("red_box")]
         self.table_geom = [self.geom_id("table")]
         self.left_pads = [self.geom_id("left/left_pad"), self.geom_id("left/right_pad")]
