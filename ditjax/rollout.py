@@ -119,7 +119,10 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
 
     def query(carry: Carry, t):
         key = jax.random.fold_in(carry.key, t)
-        chunk = policy.sample(params, observe(carry.env_state), key, steps=sample_steps)
+        # Steps run without cameras; the worlds are rendered only here, when the policy looks.
+        env_state = jax.vmap(env.observe)(carry.env_state)
+        carry = dataclasses.replace(carry, env_state=env_state)
+        chunk = policy.sample(params, observe(env_state), key, steps=sample_steps)
         if stats is not None:
             chunk = unnormalize(stats["actions"], chunk)
         ens = jax.vmap(ensemble_add)(carry.ens, chunk) if ensemble == "exp" else carry.ens
@@ -132,7 +135,7 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
             action = jax.vmap(ensemble_action)(carry.ens)
         else:
             action = carry.chunk_BHA[:, carry.since_query]
-        new_state = jax.vmap(env.step)(carry.env_state, action)
+        new_state = jax.vmap(lambda st, a: env.step(st, a, render=False))(carry.env_state, action)
         live = ~carry.done_B
         env_state = _where_tree(live, new_state, carry.env_state)
         success = jnp.where(live, new_state.success, carry.success_B)
@@ -143,7 +146,8 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         ens = jax.vmap(lambda e: ensemble_advance(e, ensemble_m / query_every))(carry.ens) if ensemble == "exp" else carry.ens
         out = {}
         if frames:
-            out = {"images": {c: carry.env_state.obs["images"][c][:frames] for c in env.cameras},
+            first = jax.tree_util.tree_map(lambda x: x[:frames], carry.env_state.data)
+            out = {"images": jax.vmap(env.render_images)(first),
                    "proprio": carry.env_state.obs["proprio"][:frames], "action": action[:frames]}
         carry = Carry(env_state, ens, carry.chunk_BHA, carry.since_query + 1, done, success, progress, length,
                       diverged, carry.key)

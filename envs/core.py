@@ -123,12 +123,20 @@ class Env:
         raise NotImplementedError
 
     # ------------------------------------------------------------------ API
-    def _obs(self, data) -> dict:
-        images = {}
-        if self._renderer is not None:
-            rgb = self._renderer(data).rgb
-            images = {cam: rgb[i] for i, cam in enumerate(self.cameras)}
+    def render_images(self, data) -> dict:
+        """{camera: uint8[H, W, 3]} of one world's data ({} when the env has no cameras)."""
+        if self._renderer is None:
+            return {}
+        rgb = self._renderer(data).rgb
+        return {cam: rgb[i] for i, cam in enumerate(self.cameras)}
+
+    def _obs(self, data, images=None) -> dict:
+        images = self.render_images(data) if images is None else images
         return {"images": images, "proprio": jnp.nan_to_num(self._proprio(data)).astype(jnp.float32)}
+
+    def observe(self, state: EnvState) -> EnvState:
+        """`state` with its images re-rendered from its physics (after steps taken with `render=False`)."""
+        return state.replace(obs=dict(state.obs, images=self.render_images(state.data)))
 
     def reset(self, key) -> EnvState:
         """Randomised initial state of one world."""
@@ -146,8 +154,11 @@ class Env:
                   "instruction": jnp.asarray(instruction, jnp.int32)},
         )
 
-    def step(self, state: EnvState, action) -> EnvState:
+    def step(self, state: EnvState, action, render: bool = True) -> EnvState:
         """Applies a `action_dim` action for one control step (`n_substeps` physics steps).
+
+        render=False skips the cameras: the new state keeps the old images (stale) until `observe` is
+        called. Closed-loop rollouts that query the policy every k steps render only when it looks.
 
         A world whose qpos/qvel become non-finite ends its episode as a failure: done=True,
         success=0, info["diverged"]=True, and its data is frozen at the last (sanitised) state.
@@ -167,7 +178,8 @@ class Env:
         stage = jnp.where(ok, jnp.maximum(state.metrics["stage"], reward), 0.0)
         info = dict(state.info, step=step, diverged=diverged)
         return EnvState(
-            data=data, obs=self._obs(data), reward=jnp.where(ok, reward, 0.0).astype(jnp.float32),
+            data=data, obs=self._obs(data, None if render else state.obs["images"]),
+            reward=jnp.where(ok, reward, 0.0).astype(jnp.float32),
             done=(step >= self.horizon) | diverged, success=success.astype(jnp.float32),
             metrics=dict(state.metrics, progress=progress.astype(jnp.float32), stage=stage.astype(jnp.float32)),
             info=info,

@@ -247,9 +247,9 @@ class FrankaEnv(core.Env):
         extra = {k: jnp.zeros_like(v) for k, v in self._extra_metrics(state.data).items()}
         return state.replace(metrics=dict(state.metrics, **extra))
 
-    def step(self, state: core.EnvState, action) -> core.EnvState:
+    def step(self, state: core.EnvState, action, render: bool = True) -> core.EnvState:
         ctrl = self.joint_targets(state.data, action)
-        new = super().step(state, ctrl)
+        new = super().step(state, ctrl, render)
         ok = ~new.info["diverged"]
         extra = {k: jnp.where(ok, v, 0.0).astype(jnp.float32) for k, v in self._extra_metrics(new.data).items()}
         return new.replace(metrics=dict(new.metrics, **extra))

@@ -87,10 +87,14 @@ def test_stacked_seeds_equal_separate_calls(tiny):
     both = stacked(jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), p0, p1), keys)
     for i, p in enumerate((p0, p1)):
         one = single(p, keys)
-        for k in ("success", "progress", "length", "diverged"):
+        for k in ("success", "length", "diverged"):
             np.testing.assert_array_equal(np.asarray(both[k][i]), np.asarray(one[k]))
+        # progress is a distance-based float: batching over seeds may change its last bits
+        np.testing.assert_allclose(np.asarray(both["progress"][i]), np.asarray(one["progress"]), rtol=1e-5)
+        # vmapping over params turns convolutions into grouped ones (another summation order); float32
+        # round-off then passes through 3 queries x 2 denoising steps and the closed loop: 4e-5 measured
         np.testing.assert_allclose(np.asarray(both["frames"]["action"][i]), np.asarray(one["frames"]["action"]),
-                                   rtol=1e-5, atol=1e-6)
+                                   rtol=1e-4, atol=2e-4)
     assert both["frames"]["images"]["cam_high"].shape == (2, 6, 1, 32, 32, 3)
     # different seeds act differently
     assert not np.allclose(np.asarray(both["frames"]["action"][0]), np.asarray(both["frames"]["action"][1]))
@@ -125,3 +129,36 @@ def test_wilson_interval_and_summary():
     assert s["per_seed"][0]["success"] == 0.75 and abs(s["mean"] - 0.5) < 1e-9
     assert abs(s["sem"] - np.std([0.75, 0.25], ddof=1) / np.sqrt(2)) < 1e-9
     assert "mean over 2 seed(s)" in ev.format_table("t", s)
+
+
+def test_rendering_only_at_queries_matches_rendering_every_step(tiny):
+    """The rollout steps physics without cameras and renders when the policy looks: an image-driven policy
+    must act exactly as in a plain loop that renders after every step."""
+    env, _ = tiny
+    chunk, q, steps = 4, 2, 6
+
+    def sample(params, obs, key, *, steps=None):
+        del params, key, steps
+        brightness_B = obs["images"]["cam_high"].astype(jnp.float32).mean(axis=(1, 2, 3)) / 255.0
+        base_BA = obs["proprio"] + 0.2 * brightness_B[:, None]
+        return (base_BA[:, None] + 0.05 * jnp.arange(chunk)[None, :, None] *
+                brightness_B[:, None, None]).astype(jnp.float32)
+
+    policy = ditjax.Policy(cfg=_Cfg(("cam_high",), chunk, env.action_dim), init=None, loss=None, sample=sample)
+    keys = jax.random.split(jax.random.PRNGKey(11), 2)
+    out = jax.jit(lambda k: rollout(policy, None, env, k, steps=steps, query_every=q, ensemble="none",
+                                    frames=2))(keys)
+
+    reset = jax.jit(jax.vmap(env.reset))
+    step = jax.jit(jax.vmap(env.step))  # renders every step
+    state = reset(jax.vmap(lambda k: jax.random.split(k, 2)[0])(keys))
+    for t in range(steps):
+        np.testing.assert_array_equal(np.asarray(out["frames"]["images"]["cam_high"][t]),
+                                      np.asarray(state.obs["images"]["cam_high"]))
+        if t % q == 0:
+            plan = sample(None, {"images": state.obs["images"], "proprio": state.obs["proprio"]}, None)
+        action = plan[:, t % q]
+        np.testing.assert_allclose(np.asarray(out["frames"]["action"][t]), np.asarray(action), atol=1e-6)
+        state = step(state, action)
+    moved = np.abs(np.asarray(out["frames"]["action"][1:] - out["frames"]["action"][:-1])).max()
+    assert moved > 1e-3  # the images changed what the policy did between queries
