@@ -90,22 +90,27 @@ def ddim_step(schedule: Schedule, x_t, eps, t, t_prev, *, clip: float | None = 1
     return (jnp.sqrt(abar_prev) * x0 + jnp.sqrt(1.0 - abar_prev) * eps32).astype(x_t.dtype)
 
 
-def ddim_sample(eps_fn: Callable, schedule: Schedule, x_T, key, *, steps: int, clip: float | None = 1.0):
+def ddim_sample(eps_fn: Callable, schedule: Schedule, x_T, key, *, steps: int, clip: float | None = 1.0,
+                per_step=None, unroll: int | bool = 1):
     """Run K DDIM steps from x_T as one `lax.scan` over descending timesteps with (x, key) as the carry.
 
-    eps_fn(x_t, t_B int32[B], key) -> predicted noise like x_t. Returns x_0.
+    eps_fn(x_t, t_B int32[B], key) -> predicted noise like x_t; with `per_step` (a pytree whose leaves have a
+    leading axis K, in the order of `ddim_timesteps`), eps_fn(x_t, t_B, key, per_step[k]) at step k.
+    unroll: passed to `lax.scan` (True: a straight-line program, no device loop). Returns x_0.
     """
     T = schedule.num_timesteps
     ts = ddim_timesteps(T, steps)
     ts_prev = ts - T // steps  # diffusers: prev_timestep = t - T // K; the last one is negative
     batch = x_T.shape[0]
 
-    def body(carry, t_pair):
+    def body(carry, xs):
         x, k = carry
         k, k_step = jax.random.split(k)
-        t, t_prev = t_pair
-        eps = eps_fn(x, jnp.full((batch,), t, jnp.int32), k_step)
+        t, t_prev, extra = xs
+        t_B = jnp.full((batch,), t, jnp.int32)
+        eps = eps_fn(x, t_B, k_step) if per_step is None else eps_fn(x, t_B, k_step, extra)
         return (ddim_step(schedule, x, eps, t, t_prev, clip=clip), k), None
 
-    (x0, _), _ = jax.lax.scan(body, (x_T, key), (jnp.asarray(ts), jnp.asarray(ts_prev, jnp.int32)))
+    xs = (jnp.asarray(ts), jnp.asarray(ts_prev, jnp.int32), per_step)
+    (x0, _), _ = jax.lax.scan(body, (x_T, key), xs, unroll=unroll)
     return x0

@@ -31,7 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from ditjax import nn
-from ditjax.dit_decoder import DECODERS, block_apply, block_init, post_norm_block, post_norm_block_init, split_keys
+from ditjax.dit_decoder import (DECODERS, adaln_body, adaln_condition, adaln_modulation, block_apply, block_init,
+                                post_norm_block, post_norm_block_init, split_keys)
 
 OBS_POS = ("sinusoidal", "learned")
 
@@ -68,10 +69,18 @@ def final_layer_init(key, d: int, out_dim: int, *, zero: bool = True):
             "linear": nn.dense_init(kl, d, out_dim, init="zeros" if zero else "torch")}
 
 
+def final_modulation(params, cond_BD):
+    """(shift, scale) of the output head from its condition (any leading axes)."""
+    return tuple(jnp.split(nn.dense(params["adaLN_modulation"], jax.nn.silu(cond_BD)), 2, axis=-1))
+
+
+def final_apply(params, x_BTD, shift_BD, scale_BD):
+    return nn.dense(params["linear"], x_BTD * scale_BD[:, None] + shift_BD[:, None])
+
+
 def final_layer(params, x_BTD, cond_BD):
     """adaLN output head; like the reference it applies no LayerNorm before the modulation."""
-    shift, scale = jnp.split(nn.dense(params["adaLN_modulation"], jax.nn.silu(cond_BD)), 2, axis=-1)
-    return nn.dense(params["linear"], x_BTD * scale[:, None] + shift[:, None])
+    return final_apply(params, x_BTD, *final_modulation(params, cond_BD))
 
 
 # ----------------------------------------------------------------------------------------------- network
@@ -131,12 +140,43 @@ def encode(params, tokens_BND, cfg, *, key=None, train: bool = False):
     return outputs
 
 
+def _action_tokens(params, noisy_BTA, dtype):
+    h = nn.dense(params["ac_proj"]["fc1"], noisy_BTA.astype(dtype))
+    return nn.dense(params["ac_proj"]["fc2"], nn.gelu_tanh(h)) + params["dec_pos"].astype(dtype)
+
+
 def decode(params, noisy_BTA, t_B, enc, cfg, *, key=None, train: bool = False):
     """Predicted noise [B, chunk, A] for noisy actions at integer timesteps t_B, given `encode`'s output."""
     dtype = enc[-1].dtype
     t_emb = time_embedding(params["time_net"], t_B, cfg.time_dim, dtype)
-    h = nn.dense(params["ac_proj"]["fc1"], noisy_BTA.astype(dtype))
-    x = nn.dense(params["ac_proj"]["fc2"], nn.gelu_tanh(h)) + params["dec_pos"].astype(dtype)
+    x = _action_tokens(params, noisy_BTA, dtype)
     for p, enc_i, k in zip(params["decoder"], enc, split_keys(key, len(params["decoder"]))):
         x = block_apply(p, cfg.decoder, x, t_emb, enc_i, heads=cfg.heads, rate=cfg.dropout, key=k, train=train)
     return final_layer(params["eps_out"], x, enc[-1].mean(axis=1) + t_emb)
+
+
+# ----------------------------------------------------------------------------------------------- sampling plan
+# At sampling time every adaLN modulation depends only on the encoder output (fixed for the call) and the
+# timestep (one of K known values), so it can be computed for all K steps before the denoising loop; each step
+# then runs only the blocks' attention/MLP bodies. Same numbers as `decode`, fewer (and wider) matmuls.
+
+PLANNED_DECODERS = ("adaln_zero", "adaln_nonzero")
+
+
+def decode_plan(params, enc, ts_K, cfg):
+    """The timestep/encoder part of `decode` for timesteps ts_K int32[K]: {"blocks": per block its six
+    modulation vectors, "final": the output head's (shift, scale)}, every array [K, B, d]."""
+    if cfg.decoder not in PLANNED_DECODERS:
+        raise ValueError(f"decode_plan needs an adaLN decoder ({PLANNED_DECODERS}), got {cfg.decoder!r}")
+    dtype = enc[-1].dtype
+    t_emb_K1D = time_embedding(params["time_net"], ts_K, cfg.time_dim, dtype)[:, None]
+    blocks = [adaln_modulation(p, adaln_condition(t_emb_K1D, enc_i)) for p, enc_i in zip(params["decoder"], enc)]
+    return {"blocks": blocks, "final": final_modulation(params["eps_out"], enc[-1].mean(axis=1) + t_emb_K1D)}
+
+
+def decode_planned(params, noisy_BTA, plan_k, cfg):
+    """`decode` at one sampling step, given that step's slice of `decode_plan` (arrays [B, d]); eval mode."""
+    x = _action_tokens(params, noisy_BTA, plan_k["final"][0].dtype)
+    for p, mods in zip(params["decoder"], plan_k["blocks"]):
+        x = adaln_body(p, x, mods, heads=cfg.heads, rate=0.0, key=None, train=False)
+    return final_apply(params["eps_out"], x, *plan_k["final"])

@@ -80,19 +80,10 @@ def _shift_scale_init(key, d):
     return {"scale": xavier_dense_init(ks, d, d), "shift": xavier_dense_init(kh, d, d)}
 
 
-def _shift_scale(params, x_BTD, c_BD):
-    # The reference modulates as x * scale(c) + shift(c) (no "1 +"); the gate below keeps the block trainable.
-    return x_BTD * nn.dense(params["scale"], c_BD)[:, None] + nn.dense(params["shift"], c_BD)[:, None]
-
-
 def _gate_init(key, d, zero: bool):
     if zero:  # adaLN-Zero: the residual branch starts switched off, so the block is the identity at init
         return {"scale": nn.dense_init(key, d, d, init="zeros")}
     return {"scale": xavier_dense_init(key, d, d)}
-
-
-def _gate(params, x_BTD, c_BD):
-    return x_BTD * nn.dense(params["scale"], c_BD)[:, None]
 
 
 def _adaln_init(key, d, ffn_dim, zero: bool):
@@ -103,15 +94,40 @@ def _adaln_init(key, d, ffn_dim, zero: bool):
             "mlp_mod1": _shift_scale_init(k3, d), "mlp_mod2": _gate_init(k4, d, zero)}
 
 
-def _adaln_apply(params, x, t_emb, enc, *, heads, rate, key, train):
-    # Paper Sec. 3.2: block i is conditioned on tokenmean(e^(i)) + t, through a SiLU, as the reference.
-    c = jax.nn.silu(enc.mean(axis=1) + t_emb)
+# The six conditioning linears of an adaLN block, in the order `adaln_modulation` returns them.
+MODULATIONS = (("attn_mod1", "shift"), ("attn_mod1", "scale"), ("attn_mod2", "scale"),
+               ("mlp_mod1", "shift"), ("mlp_mod1", "scale"), ("mlp_mod2", "scale"))
+
+
+def adaln_condition(t_emb_BD, enc_BND):
+    """Paper Sec. 3.2: block i is conditioned on tokenmean(e^(i)) + t, through a SiLU, as the reference."""
+    return jax.nn.silu(enc_BND.mean(axis=1) + t_emb_BD)
+
+
+def adaln_modulation(params, c_BD):
+    """The block's six modulation vectors [..., d] from its condition, as one fused matmul.
+
+    Returns (attn shift, attn scale, attn gate, mlp shift, mlp scale, mlp gate). They depend on the timestep
+    and the encoder only, so DDIM sampling computes them for all K steps before its loop.
+    """
+    return tuple(nn.dense_fused([params[a][b] for a, b in MODULATIONS], c_BD))
+
+
+def adaln_body(params, x, mods, *, heads, rate, key, train):
+    """The adaLN block given its modulation vectors (each [B, d]). The reference modulates as
+    x * scale(c) + shift(c) (no "1 +"); the zero-initialised gates keep the block the identity at init."""
+    a_shift, a_scale, a_gate, m_shift, m_scale, m_gate = (m[:, None] for m in mods)
     k_attn, k_d1, k_d2, k_d3 = split_keys(key, 4)
-    h = _shift_scale(params["attn_mod1"], nn.layer_norm(params["norm1"], x), c)
+    h = nn.layer_norm(params["norm1"], x) * a_scale + a_shift
     h = nn.attention(params["self_attn"], h, heads=heads, dropout_rate=rate, key=k_attn, train=train)
-    x = x + _gate(params["attn_mod2"], nn.dropout(h, rate, key=k_d1, train=train), c)
-    h = _shift_scale(params["mlp_mod1"], nn.layer_norm(params["norm2"], x), c)
-    return x + _gate(params["mlp_mod2"], ffn(params, h, rate=rate, keys=(k_d2, k_d3), train=train), c)
+    x = x + nn.dropout(h, rate, key=k_d1, train=train) * a_gate
+    h = nn.layer_norm(params["norm2"], x) * m_scale + m_shift
+    return x + ffn(params, h, rate=rate, keys=(k_d2, k_d3), train=train) * m_gate
+
+
+def _adaln_apply(params, x, t_emb, enc, *, heads, rate, key, train):
+    mods = adaln_modulation(params, adaln_condition(t_emb, enc))
+    return adaln_body(params, x, mods, heads=heads, rate=rate, key=key, train=train)
 
 
 # ----------------------------------------------------------------------------------------------- ablations

@@ -8,6 +8,7 @@ Norms compute their statistics in float32 and return the input dtype, so bf16 co
 
 from __future__ import annotations
 
+import itertools
 import math
 from typing import Callable
 
@@ -60,6 +61,23 @@ def dense(params: Params, x):
     if "b" in params:
         y = y + params["b"].astype(x.dtype)
     return y
+
+
+def dense_fused(params_list, x) -> list:
+    """`[dense(p, x) for p in params_list]` computed as one matmul against the concatenated weights.
+
+    One GEMM instead of n: fewer kernel launches (what bounds small-batch inference) and a wider, more
+    efficient matmul in training. Layers without a bias contribute zeros to the concatenated bias.
+    """
+    if len(params_list) == 1:
+        return [dense(params_list[0], x)]
+    w = jnp.concatenate([p["w"].astype(x.dtype) for p in params_list], axis=1)
+    y = x @ w
+    if any("b" in p for p in params_list):
+        y = y + jnp.concatenate([p["b"].astype(x.dtype) if "b" in p else jnp.zeros(p["w"].shape[1], x.dtype)
+                                 for p in params_list])
+    splits = list(itertools.accumulate(p["w"].shape[1] for p in params_list))[:-1]
+    return jnp.split(y, splits, axis=-1)
 
 
 # ----------------------------------------------------------------------------------------------- convolutions
@@ -187,7 +205,13 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
     def split(x):  # [..., T, D] -> [..., T, H, Dh]
         return x.reshape(*x.shape[:-1], heads, dh)
 
-    q, k, v = split(dense(params["q"], q_in)), split(dense(params["k"], k_in)), split(dense(params["v"], v_in))
+    if k_in is q_in and v_in is q_in:  # self-attention: one [D, 3D] projection
+        q, k, v = dense_fused([params["q"], params["k"], params["v"]], q_in)
+    elif k_in is q_in:                 # positions added to queries and keys only
+        (q, k), v = dense_fused([params["q"], params["k"]], q_in), dense(params["v"], v_in)
+    else:
+        q, k, v = dense(params["q"], q_in), dense(params["k"], k_in), dense(params["v"], v_in)
+    q, k, v = split(q), split(k), split(v)
     use_dropout = train and dropout_rate > 0.0
     if not use_dropout and q.ndim == 4:
         out = jax.nn.dot_product_attention(q, k, v, mask=mask)

@@ -266,14 +266,26 @@ def obs_encoder_init(key, cfg: PolicyConfig) -> dict:
     return params
 
 
-def obs_encoder_apply(params, cfg: PolicyConfig, obs, *, key=None, train: bool = False, dtype=jnp.float32):
-    """Observation dict -> tokens [B, N, d_model]: camera tokens in cfg.cameras order, proprio token, goal token."""
+def obs_encoder_apply(params, cfg: PolicyConfig, obs, *, key=None, train: bool = False, dtype=jnp.float32,
+                      vmap_cameras: bool = False):
+    """Observation dict -> tokens [B, N, d_model]: camera tokens in cfg.cameras order, proprio token, goal token.
+
+    vmap_cameras: run the per-camera tokenizers as one program vmapped over camera-stacked weights (grouped
+    convolutions: a third of the kernel launches for 3 cameras; the same numbers up to round-off).
+    """
     k_prop, k_tok = (None, None) if key is None else jax.random.split(key)
     goal = obs.get("goal") if cfg.goal_dim is not None else None
     film_goal = goal.astype(dtype) if goal is not None and _film_goal_dim(cfg) else None
-    tokens = [vision.tokenizer_apply(params["tokenizers"]["shared" if cfg.share_tokenizer else cam],
-                                     obs["images"][cam], cfg.tokenizer, goal_BG=film_goal, dtype=dtype)
-              for cam in cfg.cameras]
+
+    def tokenize(p, img):
+        return vision.tokenizer_apply(p, img, cfg.tokenizer, goal_BG=film_goal, dtype=dtype)
+
+    if vmap_cameras and not cfg.share_tokenizer and len(cfg.cameras) > 1:
+        stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[params["tokenizers"][c] for c in cfg.cameras])
+        tokens = list(jax.vmap(tokenize)(stacked, jnp.stack([obs["images"][c] for c in cfg.cameras])))
+    else:
+        tokens = [tokenize(params["tokenizers"]["shared" if cfg.share_tokenizer else cam], obs["images"][cam])
+                  for cam in cfg.cameras]
     if cfg.proprio_dim:
         # Per-dimension observation dropout (paper Sec. 3.2), then one linear token (reference `_obs_proc`).
         prop = nn.dropout(obs["proprio"].astype(dtype), cfg.proprio_dropout, key=k_prop, train=train)
@@ -341,19 +353,29 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
                    "valid_fraction": mask.mean()}
         return value, metrics
 
-    def sample(params, obs, key, *, steps: int | None = None):
+    def sample(params, obs, key, *, steps: int | None = None, plan: bool = True, unroll: int | bool = True,
+               vmap_cameras: bool = False):
+        """Action chunk [B, chunk, A] (normalised) by K deterministic DDIM steps.
+
+        The encoder runs once. plan=True (adaLN decoders) computes every block's modulation for all K steps
+        before the loop (`dit.decode_plan`), so each step runs only the blocks' bodies; unroll=True makes the
+        K steps one straight-line program; vmap_cameras: see `obs_encoder_apply`. All keep the numbers of the
+        plain loop (float round-off aside).
+        """
         n = check_obs(cfg, obs, "obs")
         steps = cfg.sample_steps if steps is None else int(steps)
         k_noise, k_steps = jax.random.split(key)
         p = _cast(params)
-        # The encoder runs once; only the decoder is evaluated at each of the K denoising steps.
-        enc = dit.encode(p["noise_net"], obs_encoder_apply(p, cfg, obs, dtype=dtype), cfg)
-
-        def eps_fn(x, t_B, _key):
-            return dit.decode(p["noise_net"], x, t_B, enc, cfg)
-
+        net = p["noise_net"]
+        enc = dit.encode(net, obs_encoder_apply(p, cfg, obs, dtype=dtype, vmap_cameras=vmap_cameras), cfg)
         x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)
-        return diffusion.ddim_sample(eps_fn, schedule, x_T, k_steps, steps=steps)
+        if plan and cfg.decoder in dit.PLANNED_DECODERS:
+            ts = jnp.asarray(diffusion.ddim_timesteps(cfg.train_timesteps, steps))
+            return diffusion.ddim_sample(lambda x, t_B, _k, plan_k: dit.decode_planned(net, x, plan_k, cfg),
+                                         schedule, x_T, k_steps, steps=steps, unroll=unroll,
+                                         per_step=dit.decode_plan(net, enc, ts, cfg))
+        return diffusion.ddim_sample(lambda x, t_B, _k: dit.decode(net, x, t_B, enc, cfg), schedule, x_T, k_steps,
+                                     steps=steps, unroll=unroll)
 
     return Policy(cfg, init, loss, sample)
 

@@ -154,25 +154,66 @@ def test_sample_shape_and_determinism(tiny):
 
 
 def test_encoder_runs_once_per_sample_call(tiny, monkeypatch):
-    calls = {"encode": 0, "decode": 0}
-    encode, decode = ditjax.dit.encode, ditjax.dit.decode
+    calls = {"encode": 0, "decode_plan": 0, "decode_planned": 0}
+    originals = {name: getattr(ditjax.dit, name) for name in calls}
 
     def counting(name, fn):
         def wrapped(*a, **k):
             calls[name] += 1
             return fn(*a, **k)
         return wrapped
-    monkeypatch.setattr(ditjax.dit, "encode", counting("encode", encode))
-    monkeypatch.setattr(ditjax.dit, "decode", counting("decode", decode))
+    for name, fn in originals.items():
+        monkeypatch.setattr(ditjax.dit, name, counting(name, fn))
     obs = {k: tiny.batch[k] for k in ("images", "proprio")}
     jaxpr = jax.make_jaxpr(lambda p, o, k: tiny.policy.sample(p, o, k, steps=7))(tiny.params, obs,
                                                                                 jax.random.PRNGKey(0))
-    # one encoder trace outside the loop, one decoder trace inside the scan body (run for 7 steps)
-    assert calls == {"encode": 1, "decode": 1}
+    # one encoder trace and one modulation plan outside the loop, one decoder trace inside the scan body
+    assert calls == {"encode": 1, "decode_plan": 1, "decode_planned": 1}
     scans = [e for e in jaxpr.jaxpr.eqns if e.primitive.name == "scan"]
     assert len(scans) == 1 and scans[0].params["length"] == 7
     body_prims = {e.primitive.name for e in scans[0].params["jaxpr"].jaxpr.eqns}
     assert "conv_general_dilated" not in body_prims      # the image tokenizer is not re-run per step
+
+
+def _perturbed(params, seed=5, scale=0.1):
+    """Params as after training: the zero-initialised gates and output are no longer zero."""
+    leaves, tree = jax.tree_util.tree_flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(leaves))
+    return jax.tree_util.tree_unflatten(tree, [x + scale * jax.random.normal(k, x.shape)
+                                               for x, k in zip(leaves, keys)])
+
+
+@pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
+def test_planned_unrolled_sampling_matches_the_plain_loop(tiny, compute_dtype):
+    """Precomputed modulation + unrolled steps (the default) give the plain per-step decode's actions."""
+    pol = ditjax.make_policy(dataclasses.replace(tiny.cfg, compute_dtype=compute_dtype))
+    params = _perturbed(tiny.params)
+    obs = {k: tiny.batch[k] for k in ("images", "proprio")}
+    key = jax.random.PRNGKey(3)
+    fast = jax.jit(lambda p, o, k: pol.sample(p, o, k, steps=4))(params, obs, key)
+    plain = jax.jit(lambda p, o, k: pol.sample(p, o, k, steps=4, plan=False, unroll=1))(params, obs, key)
+    assert float(jnp.abs(plain).max()) > 0.05  # the perturbed network acts
+    tol = 1e-5 if compute_dtype == "float32" else 3e-2
+    np.testing.assert_allclose(np.asarray(fast), np.asarray(plain), atol=tol)
+
+
+def test_vmapped_camera_tokenizers_match_separate_ones():
+    cfg = _cfg(cameras=("cam_a", "cam_b"))
+    params = _perturbed(ditjax.make_policy(cfg).init(jax.random.PRNGKey(0)))
+    obs = _batch(cfg)
+    sep = jax.jit(lambda p, o: policy_lib.obs_encoder_apply(p, cfg, o))(params, obs)
+    vm = jax.jit(lambda p, o: policy_lib.obs_encoder_apply(p, cfg, o, vmap_cameras=True))(params, obs)
+    np.testing.assert_allclose(np.asarray(vm), np.asarray(sep), rtol=1e-4, atol=1e-4)
+
+
+def test_dense_fused_equals_separate_layers():
+    ks = jax.random.split(jax.random.PRNGKey(0), 4)
+    layers = [ditjax.nn.dense_init(ks[0], 8, 5), ditjax.nn.dense_init(ks[1], 8, 3, bias=False),
+              ditjax.nn.dense_init(ks[2], 8, 4)]
+    layers[0]["b"] = jnp.arange(5.0)
+    x = jax.random.normal(ks[3], (2, 6, 8))
+    for got, layer in zip(ditjax.nn.dense_fused(layers, x), layers):
+        np.testing.assert_allclose(np.asarray(got), np.asarray(ditjax.nn.dense(layer, x)), rtol=1e-6, atol=1e-6)
 
 
 # ----------------------------------------------------------------------------------------------- presets / sizes
