@@ -1,0 +1,473 @@
+"""Every GPU benchmark of issues 6 and 8 in one device call: compiled in parallel waves, timed in series.
+
+    python benchmarks/suite.py --out DIR [--reference .ref/dit-policy] [--budget-s 480] [--only train latency rollout]
+
+Writes DIR/train_step.md, DIR/latency.md, DIR/rollout.md (rewritten after every case, so a killed call keeps
+what finished), DIR/results.json and one log per case under DIR/logs/. See benchmarks/harness.py for how
+cases share the card without sharing timed regions. Cases:
+  train    ditjax dit_release bf16/f32 at batch 150 (3 x 224x224), dit_paper bf16, the 128x128 config the
+           issue-6 runs train, and the reference (its own code) under bf16 autocast, with and without
+           torch.compile.
+  latency  policy.sample at batch 1 (bf16) for each sampling variant (plain loop / modulation plan / unrolled /
+           vmapped camera tokenizers), batch 64 bf16 and f32, and the reference's get_actions.
+  rollout  env steps/s: physics, + render (3 cameras), + policy queried every step and every 10 steps, for 1, 64,
+           1024 (and 4096 without the policy) worlds, and a sequential MuJoCo C loop with the policy at batch 1.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from common import RELEASE, markdown_table, time_calls  # noqa: E402
+import harness  # noqa: E402
+
+ROLLOUT_CAMS = ("cam_high", "cam_low", "cam_right_wrist")
+
+
+# ----------------------------------------------------------------------------------------------- worker setups
+
+def _ready(x):
+    import jax
+    return jax.block_until_ready(x)
+
+
+def _cpu_flops(fn, *args) -> float:
+    """FLOPs of fn(*args) from XLA's cost analysis of the CPU lowering (GPU lowerings report none for the
+    cuDNN/cuBLAS custom calls); nothing is compiled or run."""
+    import jax
+    try:
+        lowered = jax.jit(fn).trace(*args).lower(lowering_platforms=("cpu",))
+        cost = lowered.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        return float(cost["flops"])
+    except Exception as e:  # informative only
+        print(f"cost analysis failed: {e}", file=sys.stderr)
+        return float("nan")
+
+
+def _peak_gib():
+    import jax
+    stats = jax.devices()[0].memory_stats() or {}
+    return stats.get("peak_bytes_in_use", float("nan")) / 2 ** 30
+
+
+def setup_peak(spec):
+    import jax
+    import jax.numpy as jnp
+    n = 8192
+    a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.bfloat16)
+    b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.bfloat16)
+    f = jax.jit(lambda x, y: x @ y).lower(a, b).compile()
+
+    def timed():
+        t = time_calls(lambda: f(a, b), 20, warmup=3, sync=_ready)
+        return {"bf16_tflops": 2 * n ** 3 / float(np.median(t)) / 1e12}
+    return timed
+
+
+def setup_train_ours(spec):
+    import jax
+    import ditjax
+    from ditjax import train as T
+    size = spec.get("image", 224)
+    over = dict(RELEASE, image_size=(size, size), compute_dtype="bfloat16" if spec["dtype"] == "bf16" else "float32")
+    cfg = ditjax.PolicyConfig.preset(spec["preset"], **over)
+    policy = ditjax.make_policy(cfg)
+    batch = spec["batch"]
+    tcfg = T.TrainConfig(steps=100_000, batch_size=batch, augment=spec.get("augment", False))
+    state = T.init_state(policy, tcfg, jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    data = jax.device_put({
+        "images": {c: rng.integers(0, 255, (batch, size, size, 3), dtype=np.uint8) for c in cfg.cameras},
+        "proprio": rng.normal(size=(batch, cfg.proprio_dim)).astype(np.float32),
+        "actions": rng.uniform(-1, 1, size=(batch, cfg.chunk, cfg.action_dim)).astype(np.float32),
+        "action_mask": np.ones((batch, cfg.chunk), bool)})
+    step_fn = T.make_train_step(policy, tcfg, jax.random.PRNGKey(1))
+    flops = _cpu_flops(step_fn, state, data)
+    step = T.jit_train_step(step_fn).lower(state, data).compile()
+    holder = {"s": state}
+
+    def one():
+        holder["s"], m = step(holder["s"], data)
+        return m["loss"]
+
+    def timed():
+        t = time_calls(one, spec.get("iters", 20), warmup=3, sync=_ready)
+        ms = float(np.median(t)) * 1e3
+        return {"impl": "ditjax", "preset": spec["preset"], "dtype": spec["dtype"], "image": size, "batch": batch,
+                "ms": ms, "p90_ms": float(np.percentile(t, 90)) * 1e3, "samples_s": batch / (ms / 1e3),
+                "gflop": flops / 1e9, "params_m": ditjax.count_params(state.params) / 1e6, "peak_gib": _peak_gib()}
+    return timed
+
+
+def setup_train_ref(spec):
+    import torch
+    from common import build_reference_agent
+    mode, batch = spec["mode"], spec["batch"]
+    agent = build_reference_agent(spec["reference"]).cuda().train()
+    opt = torch.optim.AdamW(agent.parameters(), lr=3e-4, betas=(0.95, 0.999), weight_decay=1e-6)
+    g = torch.Generator(device="cpu").manual_seed(0)
+    imgs = {f"cam{i}": torch.randn(batch, 1, 3, 224, 224, generator=g).cuda() for i in range(3)}
+    obs = torch.randn(batch, 14, generator=g).cuda()
+    ac = (torch.rand(batch, 100 * 14, generator=g) * 2 - 1).cuda()
+    mask = torch.ones(batch, 100 * 14, device="cuda")
+    fwd = torch.compile(agent) if mode == "bf16_compile" else agent
+
+    def one():
+        opt.zero_grad(set_to_none=True)
+        if mode == "f32":
+            loss = fwd(imgs, obs, ac, mask)
+        else:
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                loss = fwd(imgs, obs, ac, mask)
+        loss.backward()
+        opt.step()
+        return loss
+
+    for _ in range(3 if mode == "bf16_compile" else 1):  # torch.compile compiles at the first calls
+        one()
+    torch.cuda.synchronize()
+    torch.cuda.reset_peak_memory_stats()
+
+    def timed():
+        t = time_calls(one, spec.get("iters", 20), warmup=3, sync=lambda o: torch.cuda.synchronize())
+        ms = float(np.median(t)) * 1e3
+        return {"impl": "reference", "preset": "dit_release", "dtype": mode, "image": 224, "batch": batch, "ms": ms,
+                "p90_ms": float(np.percentile(t, 90)) * 1e3, "samples_s": batch / (ms / 1e3),
+                "params_m": sum(p.numel() for p in agent.parameters()) / 1e6,
+                "peak_gib": torch.cuda.max_memory_allocated() / 2 ** 30}
+    return timed
+
+
+def setup_latency_ours(spec):
+    import jax
+    import jax.numpy as jnp
+    import ditjax
+    from ditjax.data.normalize import NormStats, unnormalize
+    dtype, batch, size = spec["dtype"], spec["batch"], spec.get("image", 224)
+    cfg = ditjax.PolicyConfig.preset(spec.get("preset", "dit_release"), **dict(RELEASE, image_size=(size, size)),
+                                     compute_dtype="bfloat16" if dtype == "bf16" else "float32")
+    policy = ditjax.make_policy(cfg)
+    params = jax.jit(policy.init)(jax.random.PRNGKey(0))
+    a = cfg.action_dim
+    stats = NormStats(mean=jnp.zeros(a), std=jnp.ones(a), min=-2 * jnp.ones(a), max=2 * jnp.ones(a))
+    rng = np.random.default_rng(0)
+    obs = jax.device_put({"images": {c: rng.integers(0, 255, (batch, size, size, 3), dtype=np.uint8)
+                                     for c in cfg.cameras},
+                          "proprio": rng.normal(size=(batch, cfg.proprio_dim)).astype(np.float32)})
+    kw = {k: spec[k] for k in ("plan", "unroll", "vmap_cameras") if k in spec}
+    key = jax.random.PRNGKey(1)
+
+    def sample(p, o, k):
+        return unnormalize(stats, policy.sample(p, o, k, **kw))
+    flops = _cpu_flops(sample, params, obs, key)
+    fn = jax.jit(sample).lower(params, obs, key).compile()
+
+    def timed():
+        t = time_calls(lambda: fn(params, obs, key), spec.get("iters", 100), warmup=5, sync=_ready)
+        return {"impl": "ditjax", "variant": spec.get("variant", "default"), "batch": batch, "dtype": dtype,
+                "p50_ms": float(np.median(t)) * 1e3, "p99_ms": float(np.percentile(t, 99)) * 1e3,
+                "gflop": flops / 1e9}
+    return timed
+
+
+def setup_latency_ref(spec):
+    import torch
+    from common import build_reference_agent
+    agent = build_reference_agent(spec["reference"]).cuda().eval()
+    inputs = {}
+    for b in spec["batches"]:
+        inputs[b] = ({f"cam{i}": torch.randn(b, 1, 3, 224, 224, device="cuda") for i in range(3)},
+                     torch.randn(b, 14, device="cuda"))
+
+    @torch.no_grad()
+    def one(b, mode):
+        imgs, obs = inputs[b]
+        if mode == "bf16":
+            with torch.autocast("cuda", dtype=torch.bfloat16):
+                return agent.get_actions(imgs, obs, n_steps=10)
+        return agent.get_actions(imgs, obs, n_steps=10)
+
+    for b in spec["batches"]:
+        for mode in spec["modes"]:
+            one(b, mode)
+    torch.cuda.synchronize()
+
+    def timed():
+        rows = []
+        for b in spec["batches"]:
+            for mode in spec["modes"]:
+                t = time_calls(lambda: one(b, mode), spec.get("iters", 30), warmup=3,
+                               sync=lambda o: torch.cuda.synchronize())
+                rows.append({"impl": "reference", "variant": "get_actions", "batch": b,
+                             "dtype": "bf16 autocast" if mode == "bf16" else "f32",
+                             "p50_ms": float(np.median(t)) * 1e3, "p99_ms": float(np.percentile(t, 99)) * 1e3})
+        return {"rows": rows}
+    return timed
+
+
+def _rollout_program(spec):
+    """(compiled fn, args, worlds, steps) for one rollout mode."""
+    import jax
+    import envs
+    task, n, steps, size, mode = spec["task"], spec["worlds"], spec["steps"], spec.get("image", 224), spec["mode"]
+    keys = jax.random.split(jax.random.PRNGKey(0), n)
+    if mode == "physics":
+        env = envs.make(task, cameras=())
+
+        def run(keys):
+            s = jax.vmap(env.reset)(keys)
+            a = s.obs["proprio"]  # hold the initial pose
+            s, _ = jax.lax.scan(lambda s, _: (jax.vmap(env.step)(s, a), None), s, None, length=steps)
+            return s.success
+        return jax.jit(run).lower(keys).compile(), (keys,)
+    env = envs.make(task, cameras=ROLLOUT_CAMS, image_size=(size, size))
+    if mode == "render":
+        def run(keys):
+            s = jax.vmap(env.reset)(keys)
+            a = s.obs["proprio"]
+
+            def body(s, _):
+                s = jax.vmap(env.step)(s, a)  # renders every step
+                return s, s.obs["images"][ROLLOUT_CAMS[0]][:, 0, 0, 0].astype(jax.numpy.float32).sum()
+            return jax.lax.scan(body, s, None, length=steps)[1]
+        return jax.jit(run).lower(keys).compile(), (keys,)
+    import ditjax
+    from ditjax.rollout import rollout
+    cfg = ditjax.PolicyConfig.preset(spec.get("preset", "dit_release"), cameras=ROLLOUT_CAMS, image_size=(size, size),
+                                     proprio_dim=env.proprio_dim, action_dim=env.action_dim, chunk=100,
+                                     compute_dtype="bfloat16")
+    policy = ditjax.make_policy(cfg)
+    params = jax.jit(policy.init)(jax.random.PRNGKey(0))
+    fn = jax.jit(lambda p, k: rollout(policy, p, env, k, steps=steps, query_every=spec["q"])["success"])
+    return fn.lower(params, keys).compile(), (params, keys)
+
+
+def _policy_query_flops(size, preset):
+    import jax
+    import ditjax
+    cfg = ditjax.PolicyConfig.preset(preset, cameras=ROLLOUT_CAMS, image_size=(size, size), proprio_dim=14,
+                                     action_dim=14, chunk=100, compute_dtype="bfloat16")
+    policy = ditjax.make_policy(cfg)
+    params = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
+    obs = {"images": {c: jax.ShapeDtypeStruct((1, size, size, 3), np.uint8) for c in ROLLOUT_CAMS},
+           "proprio": jax.ShapeDtypeStruct((1, 14), np.float32)}
+    return _cpu_flops(policy.sample, params, obs, jax.random.PRNGKey(0))
+
+
+def setup_rollout(spec):
+    """One or more rollout modes compiled in setup, timed one after another (a full call each, after one warm
+    call), so small cases can share a worker."""
+    progs = [(s, *_rollout_program(s)) for s in spec["modes"]]
+    first = spec["modes"][0]
+    flops = (_policy_query_flops(first.get("image", 224), first.get("preset", "dit_release"))
+             if any("q" in s for s in spec["modes"]) else None)
+
+    def timed():
+        rows = []
+        for s, fn, args in progs:
+            _ready(fn(*args))
+            t0 = time.perf_counter()
+            _ready(fn(*args))
+            dt = time.perf_counter() - t0
+            sps = s["worlds"] * s["steps"] / dt
+            row = {"mode": s["label"], "worlds": s["worlds"], "steps_s": sps, "ms_per_step": dt / s["steps"] * 1e3}
+            if "q" in s and flops:
+                row["policy_tflops"] = sps / s["q"] * flops / 1e12
+            rows.append(row)
+        return {"rows": rows, "query_gflop": flops / 1e9 if flops else None}
+    return timed
+
+
+def setup_sequential(spec):
+    import types
+    import jax
+    import jax.numpy as jnp
+    import mujoco
+    from mujoco import mjx
+    import envs
+    import ditjax
+    from envs.render import make_renderer
+    task, steps, size = spec["task"], spec["steps"], spec.get("image", 224)
+    env = envs.make(task, cameras=())
+    cfg = ditjax.PolicyConfig.preset(spec.get("preset", "dit_release"), cameras=ROLLOUT_CAMS,
+                                     image_size=(size, size), proprio_dim=env.proprio_dim, action_dim=env.action_dim,
+                                     chunk=100, compute_dtype="bfloat16")
+    policy = ditjax.make_policy(cfg)
+    params = jax.jit(policy.init)(jax.random.PRNGKey(0))
+    renderer = make_renderer(env.mj_model, ROLLOUT_CAMS, size, size)
+    fields = ("cam_xpos", "cam_xmat", "geom_xpos", "geom_xmat", "xmat", "xpos", "light_xpos", "light_xdir")
+    render = jax.jit(lambda arrays: renderer(types.SimpleNamespace(**arrays)).rgb)
+    sample = jax.jit(policy.sample)
+    ctrl = jax.jit(env._ctrl)
+    proprio = jax.jit(lambda qpos: env._proprio(types.SimpleNamespace(qpos=qpos)))
+    m = env.mj_model
+    d = mujoco.MjData(m)
+    mjx.get_data_into(d, m, jax.jit(env.reset)(jax.random.PRNGKey(0)).data)
+
+    def one_step(t):
+        rgb = render({f: getattr(d, f) for f in fields})  # the C data's poses, rendered on the device
+        obs = {"images": {c: rgb[i][None] for i, c in enumerate(ROLLOUT_CAMS)},
+               "proprio": proprio(jnp.asarray(d.qpos))[None]}
+        chunk = np.asarray(sample(params, obs, jax.random.PRNGKey(t)))
+        d.ctrl[:] = np.asarray(ctrl(jnp.asarray(chunk[0, 0])))
+        for _ in range(env.n_substeps):
+            mujoco.mj_step(m, d)
+
+    for t in range(3):
+        one_step(t)
+
+    def timed():
+        t0 = time.perf_counter()
+        for t in range(steps):
+            one_step(t)
+        dt = time.perf_counter() - t0
+        return {"rows": [{"mode": "sequential C loop + policy q=1", "worlds": 1, "steps_s": steps / dt,
+                          "ms_per_step": dt / steps * 1e3}]}
+    return timed
+
+
+SETUPS = {"peak": setup_peak, "train_ours": setup_train_ours, "train_ref": setup_train_ref,
+          "latency_ours": setup_latency_ours, "latency_ref": setup_latency_ref, "rollout": setup_rollout,
+          "sequential": setup_sequential}
+
+
+# ----------------------------------------------------------------------------------------------- the case list
+
+FULL = dict(preset="dit_release", image=224, batch=150, small_batch=128, small_image=128, lat_batch=64,
+            worlds=(1, 64, 1024), physics_worlds=(1, 64, 1024, 4096), paper="dit_paper")
+SMOKE = dict(preset="tiny", image=32, batch=2, small_batch=2, small_image=32, lat_batch=2, worlds=(1, 2),
+             physics_worlds=(1, 2), paper="tiny")   # --smoke: the same cases at toy sizes, for CPU checks
+
+
+def cases(groups, ref, task, roll_steps, sc=FULL):
+    """Ordered so the greedy wave packing gives: training; latency + rollout; the optional extras last."""
+    me = str(Path(__file__).resolve())
+    pre, img = sc["preset"], sc["image"]
+    C = harness.Case
+    first, second, extras = [C("peak", me, {"kind": "peak"}, mem=0.04)], [], []
+    if "train" in groups:
+        first += [C("train_ours_bf16", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
+                                                image=img), mem=0.18)]
+        if ref:
+            first += [C("train_ref_bf16_compile", me, dict(kind="train_ref", mode="bf16_compile", batch=sc["batch"],
+                                                           reference=ref), mem=0.2),
+                      C("train_ref_bf16", me, dict(kind="train_ref", mode="bf16", batch=sc["batch"], reference=ref),
+                        mem=0.2)]
+        first += [C("train_ours_small", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["small_batch"],
+                                                 image=sc["small_image"]), mem=0.1),
+                  C("train_ours_paper_bf16", me, dict(kind="train_ours", preset=sc["paper"], dtype="bf16",
+                                                      batch=sc["batch"], image=img), mem=0.2)]
+        extras += [C("train_ours_f32", me, dict(kind="train_ours", preset=pre, dtype="f32", batch=sc["batch"],
+                                                image=img), mem=0.27)]
+    if "latency" in groups:
+        def lat(name, batch, dtype, variant, **kw):
+            return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
+                                    variant=variant, **kw), mem=0.03 if batch == 1 else 0.06)
+        second += [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False, unroll=1),
+                   lat("lat_b1_default", 1, "bf16", "plan + unroll (default)"),
+                   lat("lat_b1_vmapcams", 1, "bf16", "plan + unroll + vmapped cameras", vmap_cameras=True),
+                   lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan + unroll (default)")]
+        if ref:
+            second.append(C("lat_ref", me, dict(kind="latency_ref", reference=ref, batches=[1, sc["lat_batch"]],
+                                                modes=["f32", "bf16"]), mem=0.06))
+        extras += [lat("lat_b1_plan_only", 1, "bf16", "plan", plan=True, unroll=1),
+                   lat("lat_b1_f32", 1, "f32", "plan + unroll (default)"),
+                   lat("lat_bN_f32", sc["lat_batch"], "f32", "plan + unroll (default)")]
+    if "rollout" in groups:
+        def mode(label, worlds, **kw):
+            return dict(label=label, task=task, worlds=worlds, steps=roll_steps, image=img, preset=pre, **kw)
+        small = [mode("physics", n, mode="physics") for n in sc["physics_worlds"]]
+        small += [mode("physics+render (3 cams)", n, mode="render") for n in sc["worlds"]]
+        second.append(C("roll_physics_render", me, dict(kind="rollout", modes=small), mem=0.1))
+        for n in sc["worlds"]:
+            second.append(C(f"roll_policy_{n}", me, dict(kind="rollout", modes=[
+                mode(f"physics+render+policy q={q}", n, mode="policy", q=q) for q in (1, 10)]),
+                mem=0.3 if n >= 1024 else 0.05))
+        second.append(C("roll_sequential", me, dict(kind="sequential", task=task, steps=roll_steps, image=img,
+                                                     preset=pre), mem=0.04))
+    return first + second + extras
+
+
+# ----------------------------------------------------------------------------------------------- tables
+
+def write_tables(results, out: Path):
+    peak = next((r["bf16_tflops"] for r in results if "bf16_tflops" in r), float("nan"))
+    header = f"bf16 matmul peak measured in this call: {peak:.0f} TFLOP/s (8192^3, jax)\n\n"
+    train = [r for r in results if r.get("impl") and "ms" in r]
+    refs = [r["ms"] for r in train if r["impl"] == "reference"]
+    for r in train:
+        if r.get("gflop") == r.get("gflop") and r.get("gflop"):
+            r["mfu"] = r["gflop"] * 1e9 / (r["ms"] / 1e3) / (peak * 1e12)
+        if refs:
+            r["x_ref_best"] = min(refs) / r["ms"]
+    (out / "train_step.md").write_text(header + markdown_table(train, [
+        ("impl", "impl"), ("preset", "preset"), ("dtype", "precision"), ("image", "image"), ("batch", "batch"),
+        ("ms", "ms/step"), ("samples_s", "samples/s"), ("gflop", "GFLOP/step"), ("mfu", "MFU"),
+        ("peak_gib", "peak GiB"), ("x_ref_best", "x ref best"), ("compile_s", "setup s")]) + "\n")
+    lat = [r for r in results if "p50_ms" in r]
+    lat += [dict(x) for r in results for x in r.get("rows", []) if "p50_ms" in x]
+    for r in lat:
+        ref = [x["p50_ms"] for x in lat if x["impl"] == "reference" and x["batch"] == r["batch"]]
+        if ref and r["impl"] == "ditjax":
+            r["x_ref_best"] = min(ref) / r["p50_ms"]
+    (out / "latency.md").write_text(markdown_table(lat, [
+        ("impl", "impl"), ("variant", "variant"), ("batch", "batch"), ("dtype", "precision"), ("p50_ms", "p50 ms"),
+        ("p99_ms", "p99 ms"), ("gflop", "GFLOP/call"), ("x_ref_best", "x ref best")]) + "\n")
+    roll = [dict(x) for r in results for x in r.get("rows", []) if "steps_s" in x]
+    qflop = next((r["query_gflop"] for r in results if r.get("query_gflop")), None)
+    seq = [x["steps_s"] for x in roll if x["mode"].startswith("sequential")]
+    for x in roll:
+        if "policy_tflops" in x:
+            x["frac_peak"] = x["policy_tflops"] / peak
+        if seq:
+            x["x_sequential"] = x["steps_s"] / seq[0]
+    note = (f"policy: {qflop:.1f} GFLOP per query per world (XLA cost analysis of the CPU lowering)\n\n"
+            if qflop else "")
+    (out / "rollout.md").write_text(note + markdown_table(roll, [
+        ("mode", "mode"), ("worlds", "worlds"), ("steps_s", "env steps/s"), ("ms_per_step", "ms per control step"),
+        ("policy_tflops", "policy TFLOP/s"), ("frac_peak", "fraction of bf16 peak"),
+        ("x_sequential", "x sequential")]) + "\n")
+    errors = [r for r in results if "error" in r]
+    (out / "errors.md").write_text("\n\n".join(f"{e['case']}: {e['error']}" for e in errors) + "\n")
+    (out / "results.json").write_text(json.dumps(results, indent=1))
+
+
+def main():
+    if "--worker" in sys.argv:
+        spec = json.loads(sys.argv[sys.argv.index("--worker") + 1])
+        harness.serve(SETUPS[spec["kind"]])
+        return
+    p = argparse.ArgumentParser()
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--reference", default=None)
+    p.add_argument("--only", nargs="+", default=["train", "latency", "rollout"])
+    p.add_argument("--task", default="aloha_transfer_cube")
+    p.add_argument("--rollout-steps", type=int, default=20)
+    p.add_argument("--budget-s", type=float, default=480, help="start no new wave after this many seconds")
+    p.add_argument("--parallel", type=int, default=10)
+    p.add_argument("--mem-budget", type=float, default=0.95)
+    p.add_argument("--smoke", action="store_true", help="toy sizes (CPU check of the whole suite)")
+    p.add_argument("--setup-timeout", type=float, default=240)
+    a = p.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    todo = cases(a.only, a.reference, a.task, a.rollout_steps, SMOKE if a.smoke else FULL)
+    results = []
+
+    def keep(r):
+        results.append(r)
+        write_tables(results, a.out)
+    harness.run(todo, log_dir=a.out / "logs", max_parallel=a.parallel, mem_budget=a.mem_budget,
+                setup_timeout=a.setup_timeout,
+                deadline=time.monotonic() + a.budget_s, on_result=keep)
+
+
+if __name__ == "__main__":
+    main()
