@@ -36,6 +36,52 @@ def time_calls(fn, n: int, warmup: int = 3, sync=None) -> np.ndarray:
     return np.asarray(times)
 
 
+def jaxpr_flops(fn, *args) -> float:
+    """Matmul + convolution FLOPs of fn(*args), counted on its jaxpr (2 per multiply-add).
+
+    Backend independent (XLA's GPU cost analysis does not see cuBLAS/cuDNN calls) and nothing runs. A grad
+    inside fn appears as explicit transposed dots/convs, so a training step counts forward + backward. scan
+    bodies count `length` times, cond the costliest branch, while bodies once; elementwise work is ignored.
+    """
+    import jax
+    return float(_jaxpr_flops(jax.make_jaxpr(fn)(*args).jaxpr))
+
+
+def _jaxpr_flops(jaxpr) -> int:
+    import math
+    import jax.extend.core as jcore
+    total = 0
+    for e in jaxpr.eqns:
+        name = e.primitive.name
+        if name == "dot_general":
+            (lc, _), _ = e.params["dimension_numbers"]
+            lhs = e.invars[0].aval.shape
+            total += 2 * math.prod(e.outvars[0].aval.shape) * math.prod(lhs[i] for i in lc)
+        elif name == "conv_general_dilated":
+            rhs = e.invars[1].aval.shape
+            spec = e.params["dimension_numbers"].rhs_spec  # (out feature, in feature, *spatial)
+            per_out = rhs[spec[1]] * math.prod(rhs[d] for d in spec[2:])
+            total += 2 * math.prod(e.outvars[0].aval.shape) * per_out
+        else:
+            subs = []
+            for v in e.params.values():
+                for x in (v if isinstance(v, (tuple, list)) else (v,)):
+                    if isinstance(x, jcore.ClosedJaxpr):
+                        subs.append(x.jaxpr)
+                    elif isinstance(x, jcore.Jaxpr):
+                        subs.append(x)
+            if not subs:
+                continue
+            counts = [_jaxpr_flops(j) for j in subs]
+            if name == "scan":
+                total += e.params["length"] * sum(counts)
+            elif name == "cond":
+                total += max(counts)
+            else:
+                total += sum(counts)
+    return total
+
+
 def jax_bf16_matmul_tflops(n: int = 8192, iters: int = 20) -> float:
     """Measured dense bf16 matmul rate of the current device (TFLOP/s), the denominator of MFU."""
     import jax

@@ -123,6 +123,8 @@ def run(cases: list[Case], *, log_dir: Path, max_parallel: int = 6, mem_budget: 
         if deadline is not None and time.monotonic() > deadline:
             for c in wave:
                 results.append({"case": c.name, "error": "skipped: the call's time budget was spent"})
+                if on_result:
+                    on_result(results[-1])
             continue
         print(f"wave: {[c.name for c in wave]}", flush=True)
         workers = [_Worker(c, log_dir) for c in wave]
@@ -130,9 +132,15 @@ def run(cases: list[Case], *, log_dir: Path, max_parallel: int = 6, mem_budget: 
         for w in workers:
             w.ready.wait(timeout=max(1.0, setup_timeout - (time.monotonic() - t0)))
         print(f"  compiled in {time.monotonic() - t0:.0f} s", flush=True)
+        # Stop every worker that is not ready before timing anything: a worker still compiling or autotuning
+        # would share the CPU and the GPU with the timed regions.
+        late = {}
         for w in workers:
-            r = w.go(run_timeout) if w.compile_s is not None else w.error(
-                f"not ready after {setup_timeout:.0f} s" if w.proc.poll() is None else "exited during setup")
+            if w.compile_s is None:
+                late[id(w)] = w.error(f"not ready after {setup_timeout:.0f} s" if w.proc.poll() is None
+                                      else "exited during setup")
+        for w in workers:
+            r = late.get(id(w)) or w.go(run_timeout)
             results.append(r)
             print(f"  {json.dumps(r)[:400]}", flush=True)
             if on_result:

@@ -8,8 +8,9 @@ cases share the card without sharing timed regions. Cases:
   train    ditjax dit_release bf16/f32 at batch 150 (3 x 224x224), dit_paper bf16, the 128x128 config the
            issue-6 runs train, and the reference (its own code) under bf16 autocast, with and without
            torch.compile.
-  latency  policy.sample at batch 1 (bf16) for each sampling variant (plain loop / modulation plan / unrolled /
-           vmapped camera tokenizers), batch 64 bf16 and f32, and the reference's get_actions.
+  latency  policy.sample at batch 1 (bf16) for each sampling variant (plain loop / modulation plan (default) /
+           plan + unrolled steps / plan + vmapped camera tokenizers), batch 64 bf16 and f32, and the
+           reference's get_actions.
   rollout  env steps/s: physics, + render (3 cameras), + policy queried every step and every 10 steps, for 1, 64,
            1024 (and 4096 without the policy) worlds, and a sequential MuJoCo C loop with the policy at batch 1.
 """
@@ -25,7 +26,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RELEASE, markdown_table, time_calls  # noqa: E402
+from common import RELEASE, jaxpr_flops, markdown_table, time_calls  # noqa: E402
 import harness  # noqa: E402
 
 ROLLOUT_CAMS = ("cam_high", "cam_low", "cam_right_wrist")
@@ -36,20 +37,6 @@ ROLLOUT_CAMS = ("cam_high", "cam_low", "cam_right_wrist")
 def _ready(x):
     import jax
     return jax.block_until_ready(x)
-
-
-def _cpu_flops(fn, *args) -> float:
-    """FLOPs of fn(*args) from XLA's cost analysis of the CPU lowering (GPU lowerings report none for the
-    cuDNN/cuBLAS custom calls); nothing is compiled or run."""
-    import jax
-    try:
-        lowered = jax.jit(fn).trace(*args).lower(lowering_platforms=("cpu",))
-        cost = lowered.cost_analysis()
-        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
-        return float(cost["flops"])
-    except Exception as e:  # informative only
-        print(f"cost analysis failed: {e}", file=sys.stderr)
-        return float("nan")
 
 
 def _peak_gib():
@@ -90,7 +77,7 @@ def setup_train_ours(spec):
         "actions": rng.uniform(-1, 1, size=(batch, cfg.chunk, cfg.action_dim)).astype(np.float32),
         "action_mask": np.ones((batch, cfg.chunk), bool)})
     step_fn = T.make_train_step(policy, tcfg, jax.random.PRNGKey(1))
-    flops = _cpu_flops(step_fn, state, data)
+    flops = jaxpr_flops(step_fn, state, data)
     step = T.jit_train_step(step_fn).lower(state, data).compile()
     holder = {"s": state}
 
@@ -167,7 +154,7 @@ def setup_latency_ours(spec):
 
     def sample(p, o, k):
         return unnormalize(stats, policy.sample(p, o, k, **kw))
-    flops = _cpu_flops(sample, params, obs, key)
+    flops = jaxpr_flops(sample, params, obs, key)
     fn = jax.jit(sample).lower(params, obs, key).compile()
 
     def timed():
@@ -259,7 +246,7 @@ def _policy_query_flops(size, preset):
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
     obs = {"images": {c: jax.ShapeDtypeStruct((1, size, size, 3), np.uint8) for c in ROLLOUT_CAMS},
            "proprio": jax.ShapeDtypeStruct((1, 14), np.float32)}
-    return _cpu_flops(policy.sample, params, obs, jax.random.PRNGKey(0))
+    return jaxpr_flops(policy.sample, params, obs, jax.random.PRNGKey(0))
 
 
 def setup_rollout(spec):
@@ -371,16 +358,16 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         def lat(name, batch, dtype, variant, **kw):
             return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
                                     variant=variant, **kw), mem=0.03 if batch == 1 else 0.06)
-        second += [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False, unroll=1),
-                   lat("lat_b1_default", 1, "bf16", "plan + unroll (default)"),
-                   lat("lat_b1_vmapcams", 1, "bf16", "plan + unroll + vmapped cameras", vmap_cameras=True),
-                   lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan + unroll (default)")]
+        second += [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False),
+                   lat("lat_b1_default", 1, "bf16", "plan (default)"),
+                   lat("lat_b1_unroll", 1, "bf16", "plan + unroll", unroll=True),
+                   lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True),
+                   lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan (default)")]
         if ref:
             second.append(C("lat_ref", me, dict(kind="latency_ref", reference=ref, batches=[1, sc["lat_batch"]],
                                                 modes=["f32", "bf16"]), mem=0.06))
-        extras += [lat("lat_b1_plan_only", 1, "bf16", "plan", plan=True, unroll=1),
-                   lat("lat_b1_f32", 1, "f32", "plan + unroll (default)"),
-                   lat("lat_bN_f32", sc["lat_batch"], "f32", "plan + unroll (default)")]
+        extras += [lat("lat_b1_f32", 1, "f32", "plan (default)"),
+                   lat("lat_bN_f32", sc["lat_batch"], "f32", "plan (default)")]
     if "rollout" in groups:
         def mode(label, worlds, **kw):
             return dict(label=label, task=task, worlds=worlds, steps=roll_steps, image=img, preset=pre, **kw)
@@ -429,7 +416,7 @@ def write_tables(results, out: Path):
             x["frac_peak"] = x["policy_tflops"] / peak
         if seq:
             x["x_sequential"] = x["steps_s"] / seq[0]
-    note = (f"policy: {qflop:.1f} GFLOP per query per world (XLA cost analysis of the CPU lowering)\n\n"
+    note = (f"policy: {qflop:.1f} GFLOP per query per world (matmul + conv FLOPs counted on the jaxpr)\n\n"
             if qflop else "")
     (out / "rollout.md").write_text(note + markdown_table(roll, [
         ("mode", "mode"), ("worlds", "worlds"), ("steps_s", "env steps/s"), ("ms_per_step", "ms per control step"),

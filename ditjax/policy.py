@@ -353,14 +353,14 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
                    "valid_fraction": mask.mean()}
         return value, metrics
 
-    def sample(params, obs, key, *, steps: int | None = None, plan: bool = True, unroll: int | bool = True,
+    def sample(params, obs, key, *, steps: int | None = None, plan: bool = True, unroll: int | bool = 1,
                vmap_cameras: bool = False):
         """Action chunk [B, chunk, A] (normalised) by K deterministic DDIM steps.
 
         The encoder runs once. plan=True (adaLN decoders) computes every block's modulation for all K steps
         before the loop (`dit.decode_plan`), so each step runs only the blocks' bodies; unroll=True makes the
-        K steps one straight-line program; vmap_cameras: see `obs_encoder_apply`. All keep the numbers of the
-        plain loop (float round-off aside).
+        K steps one straight-line program (longer compiles; no measured gain yet, see benchmarks/NOTES.md);
+        vmap_cameras: see `obs_encoder_apply`. All keep the numbers of the plain loop (float round-off aside).
         """
         n = check_obs(cfg, obs, "obs")
         steps = cfg.sample_steps if steps is None else int(steps)

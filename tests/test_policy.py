@@ -185,16 +185,18 @@ def _perturbed(params, seed=5, scale=0.1):
 
 @pytest.mark.parametrize("compute_dtype", ["float32", "bfloat16"])
 def test_planned_unrolled_sampling_matches_the_plain_loop(tiny, compute_dtype):
-    """Precomputed modulation + unrolled steps (the default) give the plain per-step decode's actions."""
+    """Precomputed modulation (the default), with or without unrolled steps, gives the plain decode's actions."""
     pol = ditjax.make_policy(dataclasses.replace(tiny.cfg, compute_dtype=compute_dtype))
     params = _perturbed(tiny.params)
     obs = {k: tiny.batch[k] for k in ("images", "proprio")}
     key = jax.random.PRNGKey(3)
-    fast = jax.jit(lambda p, o, k: pol.sample(p, o, k, steps=4))(params, obs, key)
-    plain = jax.jit(lambda p, o, k: pol.sample(p, o, k, steps=4, plan=False, unroll=1))(params, obs, key)
+    planned = jax.jit(lambda p, o, k: pol.sample(p, o, k, steps=4))(params, obs, key)
+    unrolled = jax.jit(lambda p, o, k: pol.sample(p, o, k, steps=4, unroll=True))(params, obs, key)
+    plain = jax.jit(lambda p, o, k: pol.sample(p, o, k, steps=4, plan=False))(params, obs, key)
     assert float(jnp.abs(plain).max()) > 0.05  # the perturbed network acts
     tol = 1e-5 if compute_dtype == "float32" else 3e-2
-    np.testing.assert_allclose(np.asarray(fast), np.asarray(plain), atol=tol)
+    np.testing.assert_allclose(np.asarray(planned), np.asarray(plain), atol=tol)
+    np.testing.assert_allclose(np.asarray(unrolled), np.asarray(plain), atol=tol)
 
 
 def test_vmapped_camera_tokenizers_match_separate_ones():
