@@ -6,8 +6,8 @@ Writes DIR/train_step.md, DIR/latency.md, DIR/rollout.md (rewritten after every 
 what finished), DIR/results.json and one log per case under DIR/logs/. See benchmarks/harness.py for how
 cases share the card without sharing timed regions. Cases:
   train    ditjax dit_release bf16/f32 at batch 150 (3 x 224x224), dit_paper bf16, the 128x128 config the
-           issue-6 runs train, and the reference (its own code) under bf16 autocast, with and without
-           torch.compile.
+           issue-6 runs train, the reference (its own code) under bf16 autocast with and without
+           torch.compile, and the step split into its parts (ResNets only, transformer only).
   latency  policy.sample at batch 1 (bf16) for each sampling variant (plain loop / modulation plan (default) /
            plan + unrolled steps / plan + vmapped camera tokenizers), batch 64 bf16 and f32, and the
            reference's get_actions.
@@ -48,7 +48,7 @@ def _peak_gib():
 def setup_peak(spec):
     import jax
     import jax.numpy as jnp
-    n = 8192
+    n = spec.get("n", 8192)
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.bfloat16)
     b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.bfloat16)
     f = jax.jit(lambda x, y: x @ y).lower(a, b).compile()
@@ -91,6 +91,61 @@ def setup_train_ours(spec):
         return {"impl": "ditjax", "preset": spec["preset"], "dtype": spec["dtype"], "image": size, "batch": batch,
                 "ms": ms, "p90_ms": float(np.percentile(t, 90)) * 1e3, "samples_s": batch / (ms / 1e3),
                 "gflop": flops / 1e9, "params_m": ditjax.count_params(state.params) / 1e6, "peak_gib": _peak_gib()}
+    return timed
+
+
+def setup_train_part(spec):
+    """Forward + backward of one part of the dit_release loss (no optimiser): "tokenizers" (the three
+    ResNets on the batch's images) or "noise_net" (encoder + decoder on random observation tokens). With the
+    full step's row this splits a training step's time between the vision and transformer parts."""
+    import jax
+    import jax.numpy as jnp
+    import ditjax
+    from ditjax import dit, diffusion
+    from ditjax.policy import obs_encoder_apply, obs_tokens_shape
+    size, batch = spec.get("image", 224), spec["batch"]
+    cfg = ditjax.PolicyConfig.preset(spec["preset"], **dict(RELEASE, image_size=(size, size)),
+                                     compute_dtype="bfloat16")
+    policy = ditjax.make_policy(cfg)
+    params = jax.jit(policy.init)(jax.random.PRNGKey(0))
+    rng = np.random.default_rng(0)
+    key = jax.random.PRNGKey(1)
+    bf = jnp.bfloat16
+    cast = lambda p: jax.tree_util.tree_map(lambda x: x.astype(bf) if x.dtype == jnp.float32 else x, p)
+    if spec["part"] == "tokenizers":
+        obs = jax.device_put({"images": {c: rng.integers(0, 255, (batch, size, size, 3), dtype=np.uint8)
+                                         for c in cfg.cameras},
+                              "proprio": rng.normal(size=(batch, cfg.proprio_dim)).astype(np.float32)})
+
+        def loss(p, obs):
+            return jnp.mean(jnp.square(obs_encoder_apply(cast(p), cfg, obs, key=key, train=True, dtype=bf)
+                                       .astype(jnp.float32)))
+        args = (params, obs)
+    else:
+        n_tok, _ = obs_tokens_shape(cfg)
+        tokens = jax.device_put(rng.normal(size=(batch, n_tok, cfg.d_model)).astype(np.float32))
+        actions = jax.device_put(rng.uniform(-1, 1, size=(batch, cfg.chunk, cfg.action_dim)).astype(np.float32))
+        schedule = diffusion.cosine_schedule(cfg.train_timesteps)
+
+        def loss(p, tokens, actions):
+            k_t, k_n, k_e, k_d = jax.random.split(key, 4)
+            t = jax.random.randint(k_t, (batch,), 0, cfg.train_timesteps)
+            noise = jax.random.normal(k_n, actions.shape)
+            net = cast(p["noise_net"])
+            enc = dit.encode(net, tokens.astype(bf), cfg, key=k_e, train=True)
+            eps = dit.decode(net, diffusion.q_sample(schedule, actions, t, noise), t, enc, cfg, key=k_d, train=True)
+            return jnp.mean(jnp.square(eps.astype(jnp.float32) - noise))
+        args = (params, tokens, actions)
+    grad = jax.value_and_grad(loss)
+    flops = jaxpr_flops(grad, *args)
+    fn = jax.jit(grad).lower(*args).compile()
+
+    def timed():
+        t = time_calls(lambda: fn(*args), spec.get("iters", 20), warmup=3, sync=_ready)
+        ms = float(np.median(t)) * 1e3
+        return {"impl": "ditjax", "preset": f"{spec['preset']}: {spec['part']} fwd+bwd only", "dtype": "bf16",
+                "image": size, "batch": batch, "ms": ms, "samples_s": batch / (ms / 1e3), "gflop": flops / 1e9,
+                "peak_gib": _peak_gib()}
     return timed
 
 
@@ -321,7 +376,8 @@ def setup_sequential(spec):
     return timed
 
 
-SETUPS = {"peak": setup_peak, "train_ours": setup_train_ours, "train_ref": setup_train_ref,
+SETUPS = {"peak": setup_peak, "train_ours": setup_train_ours, "train_part": setup_train_part,
+          "train_ref": setup_train_ref,
           "latency_ours": setup_latency_ours, "latency_ref": setup_latency_ref, "rollout": setup_rollout,
           "sequential": setup_sequential}
 
@@ -329,9 +385,9 @@ SETUPS = {"peak": setup_peak, "train_ours": setup_train_ours, "train_ref": setup
 # ----------------------------------------------------------------------------------------------- the case list
 
 FULL = dict(preset="dit_release", image=224, batch=150, small_batch=128, small_image=128, lat_batch=64,
-            worlds=(1, 64, 1024), physics_worlds=(1, 64, 1024, 4096), paper="dit_paper")
+            worlds=(1, 64, 1024), physics_worlds=(1, 64, 1024, 4096), paper="dit_paper", peak_n=8192)
 SMOKE = dict(preset="tiny", image=32, batch=2, small_batch=2, small_image=32, lat_batch=2, worlds=(1, 2),
-             physics_worlds=(1, 2), paper="tiny")   # --smoke: the same cases at toy sizes, for CPU checks
+             physics_worlds=(1, 2), paper="tiny", peak_n=256)   # --smoke: the same cases at toy sizes, for CPU checks
 
 
 def cases(groups, ref, task, roll_steps, sc=FULL):
@@ -339,7 +395,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
     me = str(Path(__file__).resolve())
     pre, img = sc["preset"], sc["image"]
     C = harness.Case
-    first, second, extras = [C("peak", me, {"kind": "peak"}, mem=0.04)], [], []
+    first, second, extras = [C("peak", me, {"kind": "peak", "n": sc["peak_n"]}, mem=0.04)], [], []
     if "train" in groups:
         first += [C("train_ours_bf16", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
                                                 image=img), mem=0.18)]
@@ -354,6 +410,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                                       batch=sc["batch"], image=img), mem=0.2)]
         extras += [C("train_ours_f32", me, dict(kind="train_ours", preset=pre, dtype="f32", batch=sc["batch"],
                                                 image=img), mem=0.27)]
+        extras += [C(f"train_part_{part}", me, dict(kind="train_part", part=part, preset=pre, batch=sc["batch"],
+                                                    image=img), mem=0.15) for part in ("tokenizers", "noise_net")]
     if "latency" in groups:
         def lat(name, batch, dtype, variant, **kw):
             return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,

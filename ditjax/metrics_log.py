@@ -46,16 +46,28 @@ class MetricsLog:
 
 def plot_curve(xy: np.ndarray, path, *, title: str = "", log_y: bool = False, size=(800, 480)) -> None:
     """A minimal line plot with axes and tick labels (no plotting dependency), written atomically."""
+    plot_curves({"": xy}, path, title=title, log_y=log_y, size=size)
+
+
+_COLOURS = ((200, 60, 20), (20, 120, 220), (40, 160, 40), (160, 40, 160))  # BGR
+
+
+def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, size=(800, 480)) -> None:
+    """Several [N, 2] (step, value) series on shared axes, with a legend when they are named."""
     import cv2
 
     w, h = size
     left, right, top, bottom = 80, 20, 40, 50
     img = np.full((h, w, 3), 255, np.uint8)
-    x, y = xy[:, 0], xy[:, 1]
-    if log_y:
-        y = np.log10(np.maximum(y, 1e-12))
-    x0, x1 = float(x.min()), float(x.max()) if x.max() > x.min() else float(x.min()) + 1
-    y0, y1 = float(y.min()), float(y.max()) if y.max() > y.min() else float(y.min()) + 1
+    curves = []
+    for label, xy in series.items():
+        xy = np.asarray(xy, np.float64)
+        y = np.log10(np.maximum(xy[:, 1], 1e-12)) if log_y else xy[:, 1]
+        curves.append((label, xy[:, 0], y))
+    x_all = np.concatenate([c[1] for c in curves])
+    y_all = np.concatenate([c[2] for c in curves])
+    x0, x1 = float(x_all.min()), float(x_all.max()) if x_all.max() > x_all.min() else float(x_all.min()) + 1
+    y0, y1 = float(y_all.min()), float(y_all.max()) if y_all.max() > y_all.min() else float(y_all.min()) + 1
     pad = 0.05 * (y1 - y0)
     y0, y1 = y0 - pad, y1 + pad
 
@@ -74,8 +86,13 @@ def plot_curve(xy: np.ndarray, path, *, title: str = "", log_y: bool = False, si
         xv = x0 + (x1 - x0) * i / 4
         q = px(xv, y0)
         cv2.putText(img, f"{xv:.0f}", (q[0] - 15, h - bottom + 18), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
-    pts = np.array([px(a, b) for a, b in zip(x, y)], np.int32)
-    cv2.polylines(img, [pts], False, (200, 60, 20), 2, cv2.LINE_AA)
+    for i, (label, x, y) in enumerate(curves):
+        colour = _COLOURS[i % len(_COLOURS)]
+        pts = np.array([px(a, b) for a, b in zip(x, y)], np.int32)
+        cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
+        if label:
+            cv2.line(img, (w - right - 150, top + 18 + 18 * i), (w - right - 125, top + 18 + 18 * i), colour, 2)
+            cv2.putText(img, label, (w - right - 118, top + 22 + 18 * i), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, title + (" (log scale)" if log_y else ""), (left, 25), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "step", (w // 2, h - 12), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     path = Path(path)
