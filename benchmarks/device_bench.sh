@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # Every GPU benchmark in one go, for one device call (tables land in $OUT/bench.md, the full log in $OUT/log.txt).
-#   bash benchmarks/device_bench.sh [STEP...]    steps: env render train latency parity rollout (default: all)
+#   bash benchmarks/device_bench.sh [STEP...]    steps: env render train latency parity rollout suite
+#   (default: all but suite; `suite` runs benchmarks/suite.py, every train/latency/rollout case compiled in
+#   parallel waves, which fits a 10-minute call where the one-by-one steps do not)
 # Expects carried wheels in .whl/ (mujoco, mujoco-mjx, mcap, optax, ... for Python 3.12) and, for the
 # reference rows, a dit-policy checkout in .ref/dit-policy (never committed).
 set -uo pipefail
@@ -34,6 +36,7 @@ for s in $steps; do
     latency) run latency 150 python benchmarks/latency.py --iters 100 --reference "$REF" --out "$OUT/latency.md"; cat "$OUT/latency.md" >> "$md" 2>/dev/null ;;
     parity) run parity 90 python benchmarks/parity_dit_policy.py --reference "$REF" --device cuda --out "$OUT/parity.md"; cat "$OUT/parity.md" >> "$md" 2>/dev/null ;;
     rollout) run rollout 125 python benchmarks/rollout.py --worlds 1 64 1024 --steps 10 --out "$OUT/rollout.md"; cat "$OUT/rollout.md" >> "$md" 2>/dev/null ;;
+    suite) run suite 570 python benchmarks/suite.py --out "$OUT/suite" --reference "$REF" --parallel 6 --setup-timeout 300 --budget-s 330; rm -rf "$OUT/suite/logs"; cat "$OUT"/suite/*.md >> "$md" 2>/dev/null ;;
     *) echo "unknown step $s" ;;
   esac
 done
