@@ -277,6 +277,7 @@ def _extra_expert(module: str, maker: str):
 _EXPERTS = {"aloha_transfer_cube": _transfer_cube_expert, "aloha_insertion": _insertion_expert,
             "aloha_pick_place": _extra_expert("envs.experts_aloha_extra", "make_pick_place_expert"),
             "aloha_pen_uncap": _extra_expert("envs.experts_aloha_extra", "make_pen_uncap_expert"),
+            "aloha_sushi_cut": _extra_expert("envs.experts_aloha_extra", "make_sushi_cut_expert"),
             "franka_toast": _extra_expert("envs.experts_franka", "make_franka_expert"),
             "franka_wipe": _extra_expert("envs.experts_franka", "make_franka_expert")}
 
@@ -313,6 +314,8 @@ def _rollout_fn(env, expert):
 # XLA:CPU (jaxlib 0.10.2) was seen to stall, all worker threads idle, when this rollout ran 200
 # worlds in one call while 50 ran fine; on CPU the batch is therefore cut into chunks of this size
 # (padded, so one compiled shape serves every chunk). Accelerators take the whole batch at once.
+# A task may ask for smaller CPU chunks (`cpu_max_batch`): aloha_sushi_cut stalled at 50 worlds
+# (2 of 2 tries) and ran at 10 and 25 (XLA_FLAGS=--xla_cpu_multi_thread_eigen=false also avoids it).
 CPU_MAX_BATCH = 50
 
 
@@ -322,7 +325,8 @@ def run_episodes(env, keys, expert: Expert | None = None, *, max_batch: int | No
     Returns (traj, success f32[B]); traj holds per-step "images" {cam: uint8[B,T,H,W,3]},
     "proprio" f32[B,T,P] and "actions" f32[B,T,A] (observation at t and the action taken at t),
     "reward"/"progress" f32[B,T] (after the action), and per-episode "diverged", "instruction".
-    `max_batch` bounds the worlds per call (default: all, or CPU_MAX_BATCH on CPU).
+    `max_batch` bounds the worlds per call (default: all, or on CPU the env's `cpu_max_batch` if it
+    has one, else CPU_MAX_BATCH).
     """
     cache = env.__dict__.setdefault("_expert_rollouts", {})
     name = "default" if expert is None else id(expert)
@@ -331,7 +335,7 @@ def run_episodes(env, keys, expert: Expert | None = None, *, max_batch: int | No
     fn = cache[name]
     n = keys.shape[0]
     if max_batch is None:
-        max_batch = CPU_MAX_BATCH if jax.default_backend() == "cpu" else n
+        max_batch = getattr(env, "cpu_max_batch", CPU_MAX_BATCH) if jax.default_backend() == "cpu" else n
     if n <= max_batch:
         return fn(keys)
     parts = []
