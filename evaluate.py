@@ -22,6 +22,8 @@ def parse_args(argv=None):
     p.add_argument("--seed", type=int, default=0, help="environment seed (episodes are shared across runs)")
     p.add_argument("--worlds", type=int, default=None,
                    help="worlds simulated per compiled call (default: all episodes at once); lower it on CPU")
+    p.add_argument("--devices", type=int, default=None,
+                   help="split the worlds across this many local devices (default: all of them)")
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (default: task horizon)")
     p.add_argument("--query-every", type=int, default=1, help="query the policy every N control steps")
     p.add_argument("--ensemble", choices=("exp", "none"), default="exp",
@@ -45,7 +47,7 @@ def main(argv=None):
     import envs
     from ditjax import evaluation as ev
     from ditjax.policy import make_policy
-    from ditjax.rollout import rollout_seeds
+    from ditjax.rollout import jit_over_devices, rollout_seeds
 
     runs = [ev.load_run(p, use_ema=not args.no_ema) for p in args.checkpoint]
     ev.check_same_config(runs)
@@ -53,24 +55,32 @@ def main(argv=None):
     task = args.task or runs[0].meta.get("task")
     if task is None:
         raise SystemExit("--task is required: the checkpoint does not record the task it was trained on")
-    env = envs.make(task, cameras=cfg.cameras, image_size=cfg.image_size)
+    probe = envs.make(task, cameras=(), image_size=cfg.image_size)  # no renderer: checks before any build
     for r in runs:
-        ev.check_compatible(r.cfg, env, where=str(r.path))
+        ev.check_compatible(r.cfg, probe, where=str(r.path))
+    env = envs.make(task, cameras=cfg.cameras, image_size=cfg.image_size)
     policy = make_policy(cfg)
     goal_table = ev.goal_table_for(cfg, env, args.text_encoder or runs[0].meta.get("text_encoder"))
     params, stats = ev.stack_params(runs), ev.stack_stats(runs)
     names = [str(r.path) for r in runs]
+    devices = jax.local_devices()
+    if args.devices is not None:
+        if not 1 <= args.devices <= len(devices):
+            raise SystemExit(f"--devices {args.devices}: this process sees {len(devices)} device(s)")
+        devices = devices[:args.devices]
     worlds = min(args.worlds or args.episodes, args.episodes)
+    worlds = -(-worlds // len(devices)) * len(devices)  # every device gets the same number of worlds
     n_video = min(args.videos, worlds)
 
-    run_fn = jax.jit(lambda p, s, k: rollout_seeds(
+    run_fn = jit_over_devices(lambda p, s, k: rollout_seeds(
         policy, p, env, k, stats_stack=s, steps=args.steps, query_every=args.query_every, ensemble=args.ensemble,
-        ensemble_m=args.ensemble_m, goal_table=goal_table, frames=n_video, sample_steps=args.ddim_steps))
+        ensemble_m=args.ensemble_m, goal_table=goal_table, frames=n_video, sample_steps=args.ddim_steps),
+        n_args=3, devices=devices)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
     chunks = [keys[i:i + worlds] for i in range(0, args.episodes, worlds)]
     if len(chunks[-1]) < worlds:  # pad the last call to the compiled batch size, drop the extra results
         pad = worlds - len(chunks[-1])
-        chunks[-1] = jax.numpy.concatenate([chunks[-1], keys[:pad]])
+        chunks[-1] = jax.numpy.concatenate([chunks[-1], jax.numpy.resize(keys, (pad,) + keys.shape[1:])])
     results, first_frames = [], None
     t0 = time.perf_counter()
     bar = tqdm(total=args.episodes, desc=f"eval {task} x {len(runs)} run(s)", unit="ep")
@@ -92,7 +102,7 @@ def main(argv=None):
               "steps": steps, "wall_s": wall, "env_steps_per_s": len(runs) * args.episodes * steps / wall,
               "summary": summary, "progress_mean": res["progress"].mean(axis=1).tolist(),
               "diverged": res["diverged"].sum(axis=1).tolist(), "length_mean": res["length"].mean(axis=1).tolist(),
-              "device": str(jax.devices()[0].device_kind)}
+              "device": str(jax.devices()[0].device_kind), "devices": len(devices)}
     out_dir = args.out or Path(names[0]) / f"eval_{task}"
     out_dir.mkdir(parents=True, exist_ok=True)
     ev.save_json(out_dir / "report.json", report)

@@ -53,9 +53,10 @@ def load_run(path, *, use_ema: bool = True) -> LoadedRun:
 def check_compatible(cfg, env, where: str = "checkpoint") -> None:
     """Raise MismatchError naming every way the policy config and the env disagree."""
     problems = []
-    missing = [c for c in cfg.cameras if c not in env.cameras]
+    known = [env.mj_model.camera(i).name for i in range(env.mj_model.ncam)]
+    missing = [c for c in cfg.cameras if c not in known]
     if missing:
-        problems.append(f"cameras {missing} are not rendered by task {env.name} (it has {list(env.cameras)})")
+        problems.append(f"cameras {missing} do not exist in task {env.name} (it has {known})")
     if tuple(cfg.image_size) != tuple(env.image_size):
         problems.append(f"image size {tuple(cfg.image_size)} != the task's {tuple(env.image_size)}")
     if cfg.action_dim != env.action_dim:

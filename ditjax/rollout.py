@@ -21,6 +21,8 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from ditjax.data.normalize import normalize, unnormalize
 
@@ -181,3 +183,19 @@ def rollout_seeds(policy, params_stack, env, keys, *, stats_stack=None, **kwargs
     if stats_stack is None:
         return jax.vmap(lambda p, k: rollout(policy, p, env, k, **kwargs))(params_stack, keys_SB)
     return jax.vmap(lambda p, s, k: rollout(policy, p, env, k, stats=s, **kwargs))(params_stack, stats_stack, keys_SB)
+
+
+def jit_over_devices(fn, n_args: int, *, keys_arg: int = -1, devices=None):
+    """`jax.jit(fn)` with the worlds split across devices: argument `keys_arg` (the per-world keys, worlds on
+    its leading axis, which must divide by the device count) is sharded, every other argument replicated.
+
+    Worlds never interact, so XLA partitions the whole rollout (physics, rendering, policy) by world with no
+    communication until the results are gathered. One device: a plain `jax.jit`.
+    """
+    devices = jax.local_devices() if devices is None else list(devices)
+    if len(devices) == 1:
+        return jax.jit(fn)
+    mesh = Mesh(np.asarray(devices), ("worlds",))
+    shardings = [NamedSharding(mesh, P())] * n_args
+    shardings[keys_arg] = NamedSharding(mesh, P("worlds"))
+    return jax.jit(fn, in_shardings=tuple(shardings))

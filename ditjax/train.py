@@ -64,8 +64,8 @@ class NonFiniteLossError(FloatingPointError):
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
     """AdamW with linear warm-up then cosine decay to 0 (diffusers' get_cosine_schedule_with_warmup)."""
-    warmup = min(cfg.warmup_steps, max(cfg.steps - 1, 0))
-    schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, max(warmup, 1), max(cfg.steps, warmup + 1), 0.0)
+    warmup = max(min(cfg.warmup_steps, cfg.steps - 1), 1)
+    schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, warmup, max(cfg.steps, warmup + 1), 0.0)
     chain = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
     chain.append(optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay))
     return optax.chain(*chain)

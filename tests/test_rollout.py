@@ -162,3 +162,54 @@ def test_rendering_only_at_queries_matches_rendering_every_step(tiny):
         state = step(state, action)
     moved = np.abs(np.asarray(out["frames"]["action"][1:] - out["frames"]["action"][:-1])).max()
     assert moved > 1e-3  # the images changed what the policy did between queries
+
+
+SHARDED_SCRIPT = '''
+import os, sys, json
+os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+sys.path.insert(0, sys.argv[1])
+import jax, jax.numpy as jnp, numpy as np
+import ditjax, envs
+from ditjax.rollout import rollout, jit_over_devices
+from tests.test_rollout import _Cfg
+assert len(jax.devices()) == 4, jax.devices()
+env = envs.make("aloha_transfer_cube", cameras=())
+
+def sample(params, obs, key, *, steps=None):  # a proprio-driven policy: worlds act differently
+    return (obs["proprio"][:, None] + 0.05 * jnp.sin(jnp.arange(8.0))[None, :, None]).astype(jnp.float32)
+
+policy = ditjax.Policy(cfg=_Cfg((), 8, env.action_dim), init=None, loss=None, sample=sample)
+keys = jax.random.split(jax.random.PRNGKey(5), 8)
+fn = lambda p, k: rollout(policy, p, env, k, steps=12, query_every=4, frames=8)
+out = {}
+for n in (1, 4):
+    res = jit_over_devices(fn, 2, devices=jax.devices()[:n])(None, keys)
+    out[n] = {"progress": np.asarray(res["progress"]).tolist(), "length": np.asarray(res["length"]).tolist(),
+              "proprio": np.asarray(res["frames"]["proprio"][-1]).tolist(),
+              "proprio0": np.asarray(res["frames"]["proprio"][0]).tolist(),
+              "devices": len(res["progress"].sharding.device_set)}
+print("RESULT" + json.dumps(out))
+'''
+
+
+def test_worlds_split_over_four_simulated_devices_match_one(tmp_path):
+    """`jit_over_devices` shards the worlds (issue 10's sharded evaluation); results equal one device's."""
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+    root = Path(__file__).resolve().parents[1]
+    script = tmp_path / "sharded.py"
+    script.write_text(SHARDED_SCRIPT)
+    proc = subprocess.run([sys.executable, str(script), str(root)], capture_output=True, text=True, cwd=root,
+                          env=dict(os.environ, JAX_PLATFORMS="cpu"), timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    import json
+    out = json.loads([l for l in proc.stdout.splitlines() if l.startswith("RESULT")][-1][len("RESULT"):])
+    one, four = out["1"], out["4"]
+    assert one["devices"] == 1 and four["devices"] == 4
+    assert one["length"] == four["length"] == [12] * 8
+    np.testing.assert_allclose(four["proprio"], one["proprio"], atol=1e-5)
+    np.testing.assert_allclose(four["progress"], one["progress"], atol=1e-6)
+    moved = np.abs(np.asarray(one["proprio"]) - np.asarray(one["proprio0"])).max()
+    assert moved > 1e-3  # the arms really moved, so the comparison covers the physics

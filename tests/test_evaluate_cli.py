@@ -1,0 +1,64 @@
+"""evaluate.py end to end on a saved tiny checkpoint: the report, a video, worlds per call and the mismatch error."""
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import jax
+import numpy as np
+import pytest
+
+import ditjax
+from ditjax import train as T
+from ditjax.data.normalize import NormStats, stats_to_dict
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+import evaluate  # noqa: E402
+
+TASK = "aloha_transfer_cube"
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A checkpoint as train.py writes it: a tiny policy on one camera of the task, 32x32 images."""
+    cfg = ditjax.PolicyConfig.preset("tiny", cameras=("cam_high",), image_size=(32, 32), proprio_dim=14,
+                                     action_dim=14, chunk=8, sample_steps=2)
+    policy = ditjax.make_policy(cfg)
+    state = T.init_state(policy, T.TrainConfig(steps=1), jax.random.PRNGKey(0))
+    d = 14
+    stats = {k: NormStats(mean=np.zeros(d, np.float32), std=np.ones(d, np.float32),
+                          min=-np.ones(d, np.float32) * 2, max=np.ones(d, np.float32) * 2)
+             for k in ("proprio", "actions")}
+    meta = {"policy_config": dataclasses.asdict(cfg), "stats": stats_to_dict(stats), "task": TASK,
+            "instructions": ["transfer the cube"], "text_encoder": None}
+    run = tmp_path_factory.mktemp("run")
+    T.save_state(run, state, meta)
+    return run
+
+
+def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path):
+    out = tmp_path / "eval"
+    # 3 episodes at 2 worlds per call: the second call is padded to 2 worlds and the extra result dropped
+    rc = evaluate.main(["--checkpoint", str(run_dir), "--episodes", "3", "--worlds", "2", "--steps", "4",
+                        "--query-every", "2", "--videos", "1", "--devices", "1", "--out", str(out)])
+    assert rc == 0
+    report = json.loads((out / "report.json").read_text())
+    assert report["task"] == TASK and report["episodes"] == 3 and report["steps"] == 4
+    assert report["devices"] == 1 and report["query_every"] == 2
+    per_seed = report["summary"]["per_seed"]
+    assert len(per_seed) == 1 and per_seed[0]["episodes"] == 3 and 0.0 <= per_seed[0]["success"] <= 1.0
+    assert report["length_mean"] == [4.0] and report["diverged"] == [0]
+    video = out / "run0_episode0.mp4"
+    assert video.exists() and video.stat().st_size > 1000
+
+
+def test_bad_device_count_and_mismatched_task_are_refused(run_dir, tmp_path):
+    with pytest.raises(SystemExit, match="--devices 99"):
+        evaluate.main(["--checkpoint", str(run_dir), "--episodes", "1", "--devices", "99", "--out", str(tmp_path)])
+    from ditjax.evaluation import MismatchError
+    # a 14-D bimanual checkpoint on the single-arm Franka task: every mismatch is named in one error
+    with pytest.raises(MismatchError, match=r"cam_high.*action dimension 14 != the task's 7"):
+        evaluate.main(["--checkpoint", str(run_dir), "--task", "franka_toast", "--episodes", "1",
+                       "--out", str(tmp_path)])
