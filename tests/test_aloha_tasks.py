@@ -1,5 +1,6 @@
-"""Extra ALOHA tasks (aloha_pick_place, aloha_pen_uncap): jit/vmap, reset layout, MJX vs MuJoCo C,
-NaN isolation, the success rules (language grounding, the cap's detent) and the experts' success."""
+"""Extra ALOHA tasks (aloha_pick_place, aloha_pen_uncap, aloha_sushi_cut): jit/vmap, reset layout, MJX vs
+MuJoCo C, NaN isolation, the success rules (language grounding, the cap's detent, the cuts' partial credit)
+and the experts' success."""
 
 import os
 import time
@@ -11,20 +12,25 @@ import numpy as np
 import pytest
 
 from envs import aloha, experts
-from envs.experts_aloha_extra import make_pen_uncap_expert, make_pick_place_expert
-from envs.tasks import pen_uncap, pick_place
+from envs.experts_aloha_extra import make_pen_uncap_expert, make_pick_place_expert, make_sushi_cut_expert
+from envs.tasks import pen_uncap, pick_place, sushi_cut
 from envs.tasks.pen_uncap import PenUncap
 from envs.tasks.pick_place import PickPlace
+from envs.tasks.sushi_cut import SushiCut
 
 BATCH = 4
 SETTLE_STEPS = 10
 MJX_VS_C_ATOL = 1e-4        # float32 MJX vs float64 C over 50 control steps (as tests/test_envs.py)
 # On a 2-core CPU one 50-world chunk of expert rollouts (CPU_MAX_BATCH) plus its compile fills the
-# time budget of this file, so CI runs 50 seeds; DITJAX_EXPERT_SEEDS=200 runs the full check
-# (measured: 200/200 for both tasks).
-EXPERT_SEEDS = int(os.environ.get("DITJAX_EXPERT_SEEDS", "50"))
+# time budget of this file, so CI runs 50 seeds, and 20 of sushi cut's 800-step episodes (50 took
+# 2.8 min against 1.2 for pick-place's); DITJAX_EXPERT_SEEDS=200 runs the full check (measured:
+# 200/200 for pick-place and pen-uncap; sushi cut 200/200 with all three cuts, 4.2 min in CPU chunks of
+# 10 worlds).
+EXPERT_SEEDS = os.environ.get("DITJAX_EXPERT_SEEDS")
+CI_SEEDS = {"aloha_sushi_cut": 20}
 MIN_SUCCESS = 0.9
-TASKS = {"aloha_pick_place": (PickPlace, make_pick_place_expert), "aloha_pen_uncap": (PenUncap, make_pen_uncap_expert)}
+TASKS = {"aloha_pick_place": (PickPlace, make_pick_place_expert), "aloha_pen_uncap": (PenUncap, make_pen_uncap_expert),
+         "aloha_sushi_cut": (SushiCut, make_sushi_cut_expert)}
 _BUILT = {}
 
 
@@ -57,6 +63,11 @@ def pp():
 @pytest.fixture(scope="module")
 def pen():
     return _build("aloha_pen_uncap")
+
+
+@pytest.fixture(scope="module")
+def sushi():
+    return _build("aloha_sushi_cut")
 
 
 def test_instructions_name_one_object_and_one_receptacle():
@@ -148,6 +159,7 @@ def test_mjx_step_matches_mujoco_c(task):
     d.qvel[:] = np.asarray(state.data.qvel[w], np.float64)
     d.qacc_warmstart[:] = np.asarray(state.data.qacc_warmstart[w], np.float64)
     d.mocap_pos[:] = np.asarray(state.data.mocap_pos[w], np.float64)
+    d.mocap_quat[:] = np.asarray(state.data.mocap_quat[w], np.float64)
     d.userdata[:] = np.asarray(state.data.userdata[w], np.float64)
     d.time = float(state.data.time[w])
     base = np.asarray(task["hold"][w])
@@ -211,16 +223,81 @@ def test_pen_reset_range_and_detent(pen):
                                atol=1e-4)
 
 
+def test_sushi_reset_ranges(sushi):
+    """Board, cup and roll spawn in their ranges, the knife hangs in the cup turned with it, no latch is set."""
+    env, reset = sushi["env"], sushi["reset"]
+    s = reset(jax.random.split(jax.random.PRNGKey(7), BATCH))
+    board = np.asarray(s.data.mocap_pos[:, env.board_mocap])
+    cup = np.asarray(s.data.mocap_pos[:, env.cup_mocap])
+    roll = np.asarray(s.data.qpos[:, env.roll_adr:env.roll_adr + 3])
+    knife = np.asarray(s.data.qpos[:, env.knife_adr:env.knife_adr + 7])
+    for pos, (xr, yr) in ((board, (sushi_cut.BOARD_X, sushi_cut.BOARD_Y)), (cup, (sushi_cut.CUP_X, sushi_cut.CUP_Y)),
+                          (roll, (sushi_cut.ROLL_X, sushi_cut.ROLL_Y))):
+        assert np.all((pos[:, 0] >= xr[0]) & (pos[:, 0] <= xr[1]) & (pos[:, 1] >= yr[0]) & (pos[:, 1] <= yr[1]))
+        assert np.ptp(pos[:, 0]) > 0
+    np.testing.assert_allclose(knife[:, :3], np.concatenate([cup[:, :2], np.full((BATCH, 1), sushi_cut.KNIFE_Z)], 1),
+                               atol=1e-6)
+    np.testing.assert_allclose(knife[:, 3:], np.asarray(s.data.mocap_quat[:, env.cup_mocap]), atol=1e-6)
+    np.testing.assert_allclose(roll[:, 2], sushi_cut.ROLL_R, atol=1e-6)
+    assert not np.any(np.asarray(jax.vmap(env.roll_on_board)(s.data)))
+    assert np.all(np.asarray(s.data.userdata) == 0)
+
+
+def _knife_at(env, state, edge_B3):
+    """`state` with the knife at rest, upright, its blade across the roll and its edge centre at `edge_B3`."""
+    axis = jax.vmap(env.roll_axis)(state.data)
+    quat = jax.vmap(sushi_cut.yaw_quat)(jnp.arctan2(axis[:, 1], axis[:, 0]))
+    centre = edge_B3 - jnp.array([0.0, 0.0, sushi_cut.BLADE_BOTTOM])
+    a = env.knife_adr
+    qpos = state.data.qpos.at[:, a:a + 3].set(centre).at[:, a + 3:a + 7].set(quat)
+    return state.replace(data=state.data.replace(qpos=qpos, qvel=jnp.zeros_like(state.data.qvel)))
+
+
+def test_sushi_cuts_earn_partial_credit(sushi):
+    """1/3 per mark the blade comes down through from above; sliding along the roll inside it cuts nothing;
+    cuts stay counted after the knife has left."""
+    env, step, hold, state = sushi["env"], sushi["step"], sushi["hold"], sushi["settled"]
+    board = state.data.mocap_pos[:, env.board_mocap]
+    a = env.roll_adr
+    rest = jnp.concatenate([board[:, :2], jnp.full((BATCH, 1), sushi_cut.BOARD_TOP + sushi_cut.ROLL_R),
+                            jnp.tile(jnp.array([[1.0, 0.0, 0.0, 0.0]]), (BATCH, 1))], 1)
+    s = state.replace(data=state.data.replace(qpos=state.data.qpos.at[:, a:a + 7].set(rest)))
+    for _ in range(3):
+        s = step(s, hold)
+    assert np.all(np.asarray(jax.vmap(env.roll_on_board)(s.data))) and np.all(np.asarray(s.success) == 0)
+    above, through, away = sushi_cut.ROLL_R + 0.01, -sushi_cut.ROLL_R + 0.005, (0.2, 0.05)
+    m0, m1, m2 = sushi_cut.MARKS
+    moves = [  # per world: (along the roll's axis, height of the edge above the axis), one control step each
+        [(0.02, above), (0.02, through), (m1, through), (m1, through), (m2, through), (m2, through)],
+        [(m0, above), (m0, through)] + [away] * 4,
+        [(m0, above), (m0, through), (m2, above), (m2, through)] + [away] * 2,
+        [(m, h) for m in sushi_cut.MARKS for h in (above, through)],
+    ]
+    for k in range(len(moves[0])):
+        roll = s.data.qpos[:, a:a + 3]
+        axis = jax.vmap(env.roll_axis)(s.data)
+        along = jnp.array([w[k][0] for w in moves])[:, None]
+        height = jnp.array([w[k][1] for w in moves])[:, None]
+        s = step(_knife_at(env, s, roll + along * axis + height * jnp.array([0.0, 0.0, 1.0])), hold)
+    np.testing.assert_allclose(np.asarray(s.success), [0.0, 1 / 3, 2 / 3, 1.0], atol=1e-6)
+    np.testing.assert_array_equal(np.asarray(jax.vmap(env.cuts)(s.data)), [[0, 0, 0], [1, 0, 0], [1, 0, 1], [1, 1, 1]])
+    np.testing.assert_array_equal(np.asarray(s.reward), [1.0, 2.0, 3.0, 4.0])      # on the board + cuts
+    assert float(s.metrics["progress"][3]) == 1.0 and np.all(np.asarray(s.metrics["progress"][:3]) < 1.0)
+    s = step(_knife_at(env, s, s.data.qpos[:, a:a + 3] + jnp.array([0.2, 0.0, 0.1])), hold)
+    np.testing.assert_allclose(np.asarray(s.success), [0.0, 1 / 3, 2 / 3, 1.0], atol=1e-6)
+
+
 @pytest.mark.parametrize("name", tuple(TASKS))
 def test_expert_success(name):
     make = TASKS[name][1]
     env = _build(name)["env"]
-    keys = jax.random.split(jax.random.PRNGKey(2024), EXPERT_SEEDS)
+    n_seeds = int(EXPERT_SEEDS) if EXPERT_SEEDS else CI_SEEDS.get(name, 50)
+    keys = jax.random.split(jax.random.PRNGKey(2024), n_seeds)
     t0 = time.time()
     traj, success = experts.run_episodes(env, keys, expert=make(env))
     success = np.asarray(success)
-    rate = float(success.mean())
-    print(f"{env.name}: scripted expert success {rate:.3f} over {EXPERT_SEEDS} seeds in {time.time() - t0:.0f} s "
+    rate = float(np.mean(success == 1))          # full successes (sushi cut scores partial credit)
+    print(f"{env.name}: scripted expert success {rate:.3f} over {n_seeds} seeds in {time.time() - t0:.0f} s "
           f"(failed seeds: {np.nonzero(success < 1)[0].tolist()})")
     assert not np.any(np.asarray(traj["diverged"]))
     assert rate >= MIN_SUCCESS, f"{env.name} expert success {rate:.3f} < {MIN_SUCCESS}"
@@ -230,6 +307,13 @@ def test_expert_success(name):
         # Both arms serve as the acting arm across seeds (the scene side is random), one at a time.
         moved = np.abs(acts[:, :, [0, 7]] - acts[:, :1, [0, 7]]).max(axis=1) > 0.1      # [B, 2] waist moved
         assert moved[:, 0].any() and moved[:, 1].any() and not np.any(moved.all(axis=1))
+    elif name == "aloha_sushi_cut":
+        # Every credit was earned: roll on the board, knife out of the cup, re-grasped, three cuts.
+        np.testing.assert_array_equal(np.asarray(traj["reward"])[success == 1].max(1), sushi_cut.N_CREDITS)
+        # The cutting arm still reaches over the board at the end, the other is back at its start pose;
+        # each arm is the cutting arm in some seeds (the expert picks which arm fetches the knife).
+        reaching = np.abs(acts[:, -1, [1, 8]] - acts[:, 0, [1, 8]]) > 0.2          # shoulders
+        assert np.all(reaching.sum(1)[success == 1] == 1) and reaching[:, 0].any() and reaching[:, 1].any()
     else:
         # The cap comes off only after the left gripper holds it on the lifted pen (stage 3 first).
         reward = np.asarray(traj["reward"])
