@@ -169,3 +169,86 @@ def device_name() -> str:
         return jax.devices()[0].device_kind
     except Exception:  # pragma: no cover - informative only
         return "unknown"
+
+
+# ----------------------------------------------------------------------------------------------- kernel profile
+
+KERNEL_CLASSES = (  # (class, substrings of the kernel name), first match wins; lower-case names
+    ("convolution (cuDNN)", ("conv", "cudnn", "implicit_gemm", "wgrad", "dgrad", "fprop")),
+    ("matmul (cuBLAS/cutlass)", ("gemm", "cutlass", "xmma", "cublas", "sm90_", "nvjet", "triton_gemm")),
+    ("attention (fused)", ("flash", "fmha", "attention")),
+    ("reduction fusion (norm statistics, sums)", ("reduce", "reduction")),
+    ("loop/elementwise fusion", ("fusion", "loop_", "input_", "wrapped_")),
+    ("copy / transpose", ("copy", "transpose", "memcpy", "memset")),
+)
+
+
+def kernel_class(name: str) -> str:
+    low = name.lower()
+    for cls, keys in KERNEL_CLASSES:
+        if any(k in low for k in keys):
+            return cls
+    return "other"
+
+
+def kernel_profile(fn, iters: int, trace_dir: str, top: int = 20) -> dict:
+    """GPU kernel time of `iters` calls of fn() (after it has run once), from a jax.profiler trace.
+
+    Returns per-call milliseconds: wall, GPU busy (union of kernel intervals), kernel count, time per kernel
+    class (KERNEL_CLASSES) and the `top` kernels by total time. busy/wall near 1 means the GPU is the limit;
+    well below 1 means launch gaps or host work (the batch-1 latency case).
+    """
+    import glob
+    import jax
+    from jax._src.profiler import ProfileData
+    jax.block_until_ready(fn())
+    jax.profiler.start_trace(trace_dir)
+    t0 = time.perf_counter()
+    for _ in range(iters):
+        out = fn()
+    jax.block_until_ready(out)
+    wall = time.perf_counter() - t0
+    jax.profiler.stop_trace()
+    path = sorted(glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True), key=os.path.getmtime)[-1]
+    data = ProfileData.from_file(path)
+    kernels, spans, names = {}, [], set()
+    for plane in data.planes:
+        if not plane.name.startswith("/device:GPU"):
+            continue
+        lines = list(plane.lines)
+        names.update(l.name for l in lines)
+        streams = [l for l in lines if l.name.lower().startswith("stream")]
+        # "XLA Ops"/"XLA Modules" lines repeat the stream events as derived ranges
+        for line in streams or [l for l in lines if "xla" not in l.name.lower()]:
+            for e in line.events:
+                kernels.setdefault(e.name, [0.0, 0])
+                kernels[e.name][0] += e.duration_ns
+                kernels[e.name][1] += 1
+                spans.append((e.start_ns, e.start_ns + e.duration_ns))
+    spans.sort()
+    busy, end = 0.0, -1.0
+    for s, t in spans:  # union of intervals: overlapping streams count once
+        if t > end:
+            busy += t - max(s, end)
+            end = t
+    per = 1e6 * iters  # ns per call -> ms per call
+    classes = {}
+    for name, (ns, _) in kernels.items():
+        classes[kernel_class(name)] = classes.get(kernel_class(name), 0.0) + ns / per
+    ranked = sorted(kernels.items(), key=lambda kv: -kv[1][0])[:top]
+    return {"wall_ms": wall * 1e3 / iters, "busy_ms": busy / per, "kernels_per_call": len(spans) / iters,
+            "gpu_lines": sorted(names)[:12],
+            "classes": dict(sorted(classes.items(), key=lambda kv: -kv[1])),
+            "top": [{"kernel": n[:90], "class": kernel_class(n), "ms": ns / per, "calls": c / iters}
+                    for n, (ns, c) in ranked]}
+
+
+def profile_markdown(title: str, prof: dict) -> str:
+    head = (f"### {title}\n\nper call: wall {prof['wall_ms']:.2f} ms, GPU busy {prof['busy_ms']:.2f} ms "
+            f"({prof['busy_ms'] / max(prof['wall_ms'], 1e-9):.0%}), {prof['kernels_per_call']:.0f} kernels\n\n")
+    cls = markdown_table([{"class": k, "ms": v, "share": v / max(prof['busy_ms'], 1e-9)}
+                          for k, v in prof["classes"].items()], [("class", "kernel class"), ("ms", "ms/call"),
+                                                                 ("share", "of busy")])
+    top = markdown_table(prof["top"], [("kernel", "kernel"), ("class", "class"), ("ms", "ms/call"),
+                                       ("calls", "launches/call")])
+    return head + cls + "\n\n" + top + "\n"

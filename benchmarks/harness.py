@@ -111,11 +111,12 @@ def waves(cases: list[Case], max_parallel: int, mem_budget: float) -> list[list[
 
 def run(cases: list[Case], *, log_dir: Path, max_parallel: int = 6, mem_budget: float = 0.9,
         setup_timeout: float = 300, run_timeout: float = 120, deadline: float | None = None,
-        on_result=None) -> list[dict]:
+        on_result=None, hold: Path | None = None, hold_max_s: float = 600) -> list[dict]:
     """Run every case; returns their result dicts in order (errors as {"case", "error"}).
 
     deadline: a time.monotonic() value after which no new wave starts (its cases are reported as skipped).
     on_result(result): called after each case, e.g. to rewrite the tables so a killed call keeps them.
+    hold: while this file exists (at most hold_max_s), timing waits: other GPU work of the call is running.
     """
     log_dir.mkdir(parents=True, exist_ok=True)
     results = []
@@ -132,6 +133,11 @@ def run(cases: list[Case], *, log_dir: Path, max_parallel: int = 6, mem_budget: 
         for w in workers:
             w.ready.wait(timeout=max(1.0, setup_timeout - (time.monotonic() - t0)))
         print(f"  compiled in {time.monotonic() - t0:.0f} s", flush=True)
+        t_hold = time.monotonic()
+        while hold is not None and hold.exists() and time.monotonic() - t_hold < hold_max_s:
+            time.sleep(1.0)
+        if hold is not None and time.monotonic() - t_hold > 1:
+            print(f"  waited {time.monotonic() - t_hold:.0f} s for {hold} to go", flush=True)
         # Stop every worker that is not ready before timing anything: a worker still compiling or autotuning
         # would share the CPU and the GPU with the timed regions.
         late = {}

@@ -1,6 +1,7 @@
 """Every GPU benchmark of issues 6 and 8 in one device call: compiled in parallel waves, timed in series.
 
-    python benchmarks/suite.py --out DIR [--reference .ref/dit-policy] [--budget-s 480] [--only train latency rollout]
+    python benchmarks/suite.py --out DIR [--reference .ref/dit-policy] [--budget-s 480] [--only train latency profile rollout]
+                                [--hold-file PATH]
 
 Writes DIR/train_step.md, DIR/latency.md, DIR/rollout.md (rewritten after every case, so a killed call keeps
 what finished), DIR/results.json and one log per case under DIR/logs/. See benchmarks/harness.py for how
@@ -11,6 +12,9 @@ cases share the card without sharing timed regions. Cases:
   latency  policy.sample at batch 1 (bf16) for each sampling variant (plain loop / modulation plan (default) /
            plan + unrolled steps / plan + vmapped camera tokenizers), batch 64 bf16 and f32, and the
            reference's get_actions.
+  profile  kernel-time profiles (jax.profiler trace, summed per kernel class and per kernel; DIR/profile.md) of
+           the dit_release bf16 train step and of batch-1 sampling, with A/B rows in the same wave: two-pass
+           GroupNorm, the sampling variants, and XLA command buffers that also capture loops (XLA_FLAGS).
   rollout  env steps/s: physics, + render (3 cameras), + policy queried every step and every 10 steps, for 1, 64,
            1024 (and 4096 without the policy) worlds, and a sequential MuJoCo C loop with the policy at batch 1.
 """
@@ -26,13 +30,41 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RELEASE, jaxpr_flops, markdown_table, time_calls  # noqa: E402
+from common import RELEASE, jaxpr_flops, markdown_table, profile_markdown, time_calls  # noqa: E402
 import harness  # noqa: E402
 
 ROLLOUT_CAMS = ("cam_high", "cam_low", "cam_right_wrist")
 
 
 # ----------------------------------------------------------------------------------------------- worker setups
+
+def _group_norm_two_pass(params, x_NHWC, *, groups, eps=1e-5):
+    """The GroupNorm ditjax used before the one-pass version (mean, then centred variance, then normalise):
+    the "gn": "two_pass" variant, so the same call measures both."""
+    import jax
+    import jax.numpy as jnp
+    n, h, w, c = x_NHWC.shape
+    x = x_NHWC.astype(jnp.float32).reshape(n, h, w, groups, c // groups)
+    mean = x.mean(axis=(1, 2, 4), keepdims=True)
+    var = jnp.square(x - mean).mean(axis=(1, 2, 4), keepdims=True)
+    y = ((x - mean) * jax.lax.rsqrt(var + eps)).reshape(n, h, w, c)
+    return (y * params["scale"] + params["bias"]).astype(x_NHWC.dtype)
+
+
+def _apply_variant(spec):
+    if spec.get("gn") == "two_pass":
+        from ditjax import nn
+        nn.group_norm = _group_norm_two_pass
+
+
+def _maybe_profile(spec, fn, result):
+    """With spec["profile"] = N: N more calls under the profiler; the kernel summary goes in the result."""
+    if spec.get("profile"):
+        import tempfile
+        from common import kernel_profile
+        result["profile"] = kernel_profile(fn, spec["profile"], tempfile.mkdtemp(prefix="ditjax_prof_"))
+    return result
+
 
 def _ready(x):
     import jax
@@ -60,6 +92,7 @@ def setup_peak(spec):
 
 
 def setup_train_ours(spec):
+    _apply_variant(spec)
     import jax
     import ditjax
     from ditjax import train as T
@@ -88,9 +121,10 @@ def setup_train_ours(spec):
     def timed():
         t = time_calls(one, spec.get("iters", 20), warmup=3, sync=_ready)
         ms = float(np.median(t)) * 1e3
-        return {"impl": "ditjax", "preset": spec["preset"], "dtype": spec["dtype"], "image": size, "batch": batch,
-                "ms": ms, "p90_ms": float(np.percentile(t, 90)) * 1e3, "samples_s": batch / (ms / 1e3),
-                "gflop": flops / 1e9, "params_m": ditjax.count_params(state.params) / 1e6, "peak_gib": _peak_gib()}
+        return _maybe_profile(spec, one, {
+            "impl": "ditjax", "preset": spec["preset"] + spec.get("label", ""), "dtype": spec["dtype"], "image": size,
+            "batch": batch, "ms": ms, "p90_ms": float(np.percentile(t, 90)) * 1e3, "samples_s": batch / (ms / 1e3),
+            "gflop": flops / 1e9, "params_m": ditjax.count_params(state.params) / 1e6, "peak_gib": _peak_gib()})
     return timed
 
 
@@ -189,6 +223,7 @@ def setup_train_ref(spec):
 
 
 def setup_latency_ours(spec):
+    _apply_variant(spec)
     import jax
     import jax.numpy as jnp
     import ditjax
@@ -214,9 +249,9 @@ def setup_latency_ours(spec):
 
     def timed():
         t = time_calls(lambda: fn(params, obs, key), spec.get("iters", 100), warmup=5, sync=_ready)
-        return {"impl": "ditjax", "variant": spec.get("variant", "default"), "batch": batch, "dtype": dtype,
-                "p50_ms": float(np.median(t)) * 1e3, "p99_ms": float(np.percentile(t, 99)) * 1e3,
-                "gflop": flops / 1e9}
+        return _maybe_profile(spec, lambda: fn(params, obs, key), {
+            "impl": "ditjax", "variant": spec.get("variant", "default"), "batch": batch, "dtype": dtype,
+            "p50_ms": float(np.median(t)) * 1e3, "p99_ms": float(np.percentile(t, 99)) * 1e3, "gflop": flops / 1e9})
     return timed
 
 
@@ -426,6 +461,25 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                                 modes=["f32", "bf16"]), mem=0.06))
         extras += [lat("lat_b1_f32", 1, "f32", "plan (default)"),
                    lat("lat_bN_f32", sc["lat_batch"], "f32", "plan (default)")]
+    if "profile" in groups:  # the profiles and A/B variants that explain the train and latency rows
+        first += [C("prof_train_bf16", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
+                                                image=img, profile=5), mem=0.18),
+                  C("train_bf16_gn_two_pass", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
+                                                       image=img, gn="two_pass", label=" (two-pass GroupNorm)"),
+                    mem=0.18)]
+
+        def lat1(name, variant, env=None, **kw):
+            return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=1, dtype="bf16",
+                                    variant=variant, **kw), mem=0.03, env=env or {})
+        graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
+                               "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
+        first += [lat1("prof_lat_b1", "plan (default)", profile=20),
+                  lat1("lat_b1_plain", "plain loop", plan=False),
+                  lat1("lat_b1_unroll", "plan + unroll", unroll=True),
+                  lat1("lat_b1_vmapcams", "plan + vmapped cameras", vmap_cameras=True),
+                  lat1("lat_b1_graphs", "plan, command buffers incl. WHILE", env=graphs),
+                  lat1("lat_b1_unroll_vmap_graphs", "plan + unroll + vmapped cameras, command buffers incl. WHILE",
+                       env=graphs, unroll=True, vmap_cameras=True)]
     if "rollout" in groups:
         def mode(label, worlds, **kw):
             return dict(label=label, task=task, worlds=worlds, steps=roll_steps, image=img, preset=pre, **kw)
@@ -480,6 +534,11 @@ def write_tables(results, out: Path):
         ("mode", "mode"), ("worlds", "worlds"), ("steps_s", "env steps/s"), ("ms_per_step", "ms per control step"),
         ("policy_tflops", "policy TFLOP/s"), ("frac_peak", "fraction of bf16 peak"),
         ("x_sequential", "x sequential")]) + "\n")
+    profs = [r for r in results if "profile" in r]
+    if profs:
+        (out / "profile.md").write_text("\n".join(profile_markdown(
+            f"{r['case']}: {r.get('preset') or r.get('variant')} batch {r['batch']} {r['dtype']}", r["profile"])
+            for r in profs))
     errors = [r for r in results if "error" in r]
     (out / "errors.md").write_text("\n\n".join(f"{e['case']}: {e['error']}" for e in errors) + "\n")
     (out / "results.json").write_text(json.dumps(results, indent=1))
@@ -501,6 +560,8 @@ def main():
     p.add_argument("--mem-budget", type=float, default=0.95)
     p.add_argument("--smoke", action="store_true", help="toy sizes (CPU check of the whole suite)")
     p.add_argument("--setup-timeout", type=float, default=240)
+    p.add_argument("--hold-file", type=Path, default=None,
+                   help="time nothing while this file exists (other GPU work of the same call is running)")
     a = p.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     todo = cases(a.only, a.reference, a.task, a.rollout_steps, SMOKE if a.smoke else FULL)
@@ -510,7 +571,7 @@ def main():
         results.append(r)
         write_tables(results, a.out)
     harness.run(todo, log_dir=a.out / "logs", max_parallel=a.parallel, mem_budget=a.mem_budget,
-                setup_timeout=a.setup_timeout,
+                setup_timeout=a.setup_timeout, hold=a.hold_file,
                 deadline=time.monotonic() + a.budget_s, on_result=keep)
 
 

@@ -154,15 +154,27 @@ def group_norm_init(c: int) -> Params:
 
 
 def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5):
-    """GroupNorm over NHWC activations (channels split into `groups` contiguous groups, as PyTorch)."""
+    """GroupNorm over NHWC activations (channels split into `groups` contiguous groups, as PyTorch).
+
+    Statistics in float32 from one pass (E[d] and E[d^2] together, d = x minus one sample of its group, which
+    XLA reduces in one fused kernel), and the normalisation folded into one per-(sample, channel) scale and
+    shift, y = x * a + b: the activation is read twice instead of three times (the op is memory-bound).
+    """
     n, h, w, c = x_NHWC.shape
     if c % groups:
         raise ValueError(f"group_norm: {c} channels cannot be split into {groups} groups")
-    x = x_NHWC.astype(jnp.float32).reshape(n, h, w, groups, c // groups)
-    mean = x.mean(axis=(1, 2, 4), keepdims=True)
-    var = jnp.square(x - mean).mean(axis=(1, 2, 4), keepdims=True)
-    y = ((x - mean) * jax.lax.rsqrt(var + eps)).reshape(n, h, w, c)
-    return (y * params["scale"] + params["bias"]).astype(x_NHWC.dtype)
+    x = x_NHWC.astype(jnp.float32)
+    xg = x.reshape(n, h * w, groups, c // groups)
+    # Shifted sums: subtracting one sample of each group (a constant, so the gradient is unchanged) keeps
+    # E[d^2] - E[d]^2 from cancelling when the mean is large against the spread.
+    shift = jax.lax.stop_gradient(xg[:, :1, :, :1])
+    d = xg - shift
+    d_mean = d.mean(axis=(1, 3))                                              # [N, G]
+    var = jnp.maximum(jnp.square(d).mean(axis=(1, 3)) - jnp.square(d_mean), 0.0)
+    mean = d_mean + shift[:, 0, :, 0]
+    a = jax.lax.rsqrt(var + eps)[:, :, None] * params["scale"].reshape(groups, -1)    # [N, G, C/G]
+    b = params["bias"].reshape(groups, -1) - mean[:, :, None] * a
+    return (x * a.reshape(n, 1, 1, c) + b.reshape(n, 1, 1, c)).astype(x_NHWC.dtype)
 
 
 # ----------------------------------------------------------------------------------------------- dropout

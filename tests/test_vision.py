@@ -320,3 +320,49 @@ def test_resnet18_matches_pytorch_groupnorm_resnet():
     err = float(np.abs(got - want).max())
     print(f"resnet18_gn vs PyTorch: max abs error {err:.2e} (output std {want.std():.3f})")
     assert err < 1e-3 * max(1.0, float(np.abs(want).max()))
+
+
+# ----------------------------------------------------------------------------------------------- group norm
+
+def _group_norm_two_pass(scale, bias, x, groups, eps):
+    """The textbook definition in float64 numpy: centred variance over (H, W, channels of the group)."""
+    n, h, w, c = x.shape
+    xg = np.asarray(x, np.float64).reshape(n, h, w, groups, c // groups)
+    mean = xg.mean(axis=(1, 2, 4), keepdims=True)
+    var = np.square(xg - mean).mean(axis=(1, 2, 4), keepdims=True)
+    y = ((xg - mean) / np.sqrt(var + eps)).reshape(n, h, w, c)
+    return y * np.asarray(scale) + np.asarray(bias)
+
+
+@pytest.mark.parametrize("offset", [0.0, 20.0])  # 20: mean 40 std, where one-pass statistics could cancel
+def test_group_norm_matches_the_two_pass_definition(offset):
+    rng = np.random.default_rng(0)
+    x = (rng.normal(size=(2, 5, 3, 32)) * 0.5 + offset).astype(np.float32)
+    p = {"scale": jnp.asarray(rng.normal(size=32), jnp.float32), "bias": jnp.asarray(rng.normal(size=32),
+                                                                                    jnp.float32)}
+    want = _group_norm_two_pass(p["scale"], p["bias"], x, 8, 1e-5)
+    got = jax.jit(lambda p, x: nn.group_norm(p, x, groups=8))(p, jnp.asarray(x))
+    np.testing.assert_allclose(np.asarray(got), want, atol=2e-4 if offset else 2e-5)
+    # each (sample, group) is normalised: unit variance, zero mean before the affine part
+    plain = np.asarray(nn.group_norm(nn.group_norm_init(32), jnp.asarray(x), groups=8)).reshape(2, 15, 8, 4)
+    np.testing.assert_allclose(plain.mean(axis=(1, 3)), 0, atol=2e-4)
+    np.testing.assert_allclose(plain.std(axis=(1, 3)), 1, atol=2e-3)
+
+
+def test_group_norm_gradient_and_dtype():
+    rng = np.random.default_rng(1)
+    x = jnp.asarray(rng.normal(size=(2, 4, 4, 16)), jnp.float32)
+    p = {"scale": jnp.asarray(rng.normal(size=16), jnp.float32), "bias": jnp.zeros(16, jnp.float32)}
+    w = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
+
+    def two_pass(x):  # the same definition in jnp, differentiated by JAX
+        xg = x.reshape(2, 4, 4, 4, 4)
+        m = xg.mean(axis=(1, 2, 4), keepdims=True)
+        v = jnp.square(xg - m).mean(axis=(1, 2, 4), keepdims=True)
+        return ((xg - m) / jnp.sqrt(v + 1e-5)).reshape(x.shape) * p["scale"] + p["bias"]
+    g_want = jax.grad(lambda x: jnp.sum(two_pass(x) * w))(x)
+    g_got = jax.grad(lambda x: jnp.sum(nn.group_norm(p, x, groups=4) * w))(x)
+    np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_want), atol=1e-4)
+    assert nn.group_norm(p, x.astype(jnp.bfloat16), groups=4).dtype == jnp.bfloat16
+    with pytest.raises(ValueError, match="cannot be split"):
+        nn.group_norm(p, x, groups=3)
