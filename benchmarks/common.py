@@ -174,7 +174,7 @@ def device_name() -> str:
 # ----------------------------------------------------------------------------------------------- kernel profile
 
 KERNEL_CLASSES = (  # (class, substrings of the kernel name), first match wins; lower-case names
-    ("convolution (cuDNN)", ("conv", "cudnn", "implicit_gemm", "wgrad", "dgrad", "fprop")),
+    ("convolution (cuDNN)", ("cudnn", "implicit_gemm", "wgrad", "dgrad", "fprop", "convolve")),
     ("matmul (cuBLAS/cutlass)", ("gemm", "cutlass", "xmma", "cublas", "sm90_", "nvjet", "triton_gemm")),
     ("attention (fused)", ("flash", "fmha", "attention")),
     ("reduction fusion (norm statistics, sums)", ("reduce", "reduction")),

@@ -1,7 +1,7 @@
 """Every GPU benchmark of issues 6 and 8 in one device call: compiled in parallel waves, timed in series.
 
     python benchmarks/suite.py --out DIR [--reference .ref/dit-policy] [--budget-s 480] [--only train latency profile rollout]
-                                [--hold-file PATH]
+                                [--cases GLOB...] [--hold-file PATH]
 
 Writes DIR/train_step.md, DIR/latency.md, DIR/rollout.md (rewritten after every case, so a killed call keeps
 what finished), DIR/results.json and one log per case under DIR/logs/. See benchmarks/harness.py for how
@@ -22,6 +22,7 @@ cases share the card without sharing timed regions. Cases:
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import json
 import sys
 import time
@@ -52,9 +53,11 @@ def _group_norm_two_pass(params, x_NHWC, *, groups, eps=1e-5):
 
 
 def _apply_variant(spec):
+    from ditjax import nn
     if spec.get("gn") == "two_pass":
-        from ditjax import nn
         nn.group_norm = _group_norm_two_pass
+    if spec.get("attention"):
+        nn.ATTENTION_IMPLEMENTATION = spec["attention"]
 
 
 def _maybe_profile(spec, fn, result):
@@ -433,7 +436,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
     first, second, extras = [C("peak", me, {"kind": "peak", "n": sc["peak_n"]}, mem=0.04)], [], []
     if "train" in groups:
         first += [C("train_ours_bf16", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
-                                                image=img), mem=0.18)]
+                                                image=img, profile=5), mem=0.18)]
         if ref:
             first += [C("train_ref_bf16_compile", me, dict(kind="train_ref", mode="bf16_compile", batch=sc["batch"],
                                                            reference=ref), mem=0.2),
@@ -455,6 +458,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                    lat("lat_b1_default", 1, "bf16", "plan (default)"),
                    lat("lat_b1_unroll", 1, "bf16", "plan + unroll", unroll=True),
                    lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True),
+                   lat("lat_b1_cudnn", 1, "bf16", "plan + cuDNN attention", attention="cudnn"),
+                   lat("lat_b1_vmapcams_cudnn", 1, "bf16", "plan + vmapped cameras + cuDNN attention",
+                       vmap_cameras=True, attention="cudnn"),
                    lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan (default)")]
         if ref:
             second.append(C("lat_ref", me, dict(kind="latency_ref", reference=ref, batches=[1, sc["lat_batch"]],
@@ -560,11 +566,14 @@ def main():
     p.add_argument("--mem-budget", type=float, default=0.95)
     p.add_argument("--smoke", action="store_true", help="toy sizes (CPU check of the whole suite)")
     p.add_argument("--setup-timeout", type=float, default=240)
+    p.add_argument("--cases", nargs="+", default=None, help="keep only these case names (glob patterns)")
     p.add_argument("--hold-file", type=Path, default=None,
                    help="time nothing while this file exists (other GPU work of the same call is running)")
     a = p.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     todo = cases(a.only, a.reference, a.task, a.rollout_steps, SMOKE if a.smoke else FULL)
+    if a.cases:
+        todo = [c for c in todo if c.name == "peak" or any(fnmatch.fnmatch(c.name, pat) for pat in a.cases)]
     results = []
 
     def keep(r):

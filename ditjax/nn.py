@@ -199,6 +199,11 @@ def attention_init(key, d: int, *, d_kv: int | None = None, bias: bool = True) -
             "v": dense_init(kv, d_kv, d, bias=bias), "out": dense_init(ko, d, d, bias=bias)}
 
 
+# `implementation` of jax.nn.dot_product_attention on the dropout-free path (None: XLA's; "cudnn": the fused
+# cuDNN kernel, GPU and bf16/f16 only). A process-wide switch, so benchmarks can compare both.
+ATTENTION_IMPLEMENTATION = None
+
+
 def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=None,
               dropout_rate: float = 0.0, key=None, train: bool = False):
     """Scaled dot-product multi-head attention.
@@ -226,7 +231,7 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
     q, k, v = split(q), split(k), split(v)
     use_dropout = train and dropout_rate > 0.0
     if not use_dropout and q.ndim == 4:
-        out = jax.nn.dot_product_attention(q, k, v, mask=mask)
+        out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=ATTENTION_IMPLEMENTATION)
     else:
         logits = jnp.einsum("...thd,...shd->...hts", q, k).astype(jnp.float32) / math.sqrt(dh)
         if mask is not None:

@@ -111,11 +111,28 @@ def _preprocess(images_BHWC, dtype):
 
 
 def _max_pool_3x3_s2(x, padding):
-    """3x3/2 max pool; padded cells are -inf (as torch.nn.MaxPool2d and flax's max_pool)."""
+    """3x3/2 max pool; padded cells are -inf (as torch.nn.MaxPool2d and flax's max_pool).
+
+    Written as the maximum of nine strided slices rather than `lax.reduce_window`: the forward is the same
+    value, and the backward becomes elementwise selects that XLA fuses, where reduce_window's gradient is a
+    select-and-scatter kernel (2.3 ms of a 68 ms dit_release training step on an H200). At ties the gradient
+    is split between the tied cells instead of going to one of them; after a ReLU the only common ties are
+    zeros, whose gradient the ReLU stops anyway.
+    """
+    h, w = x.shape[1:3]
     if isinstance(padding, int):
-        padding = ((0, 0), (padding, padding), (padding, padding), (0, 0))
-    return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max,
-                                 (1, 3, 3, 1), (1, 2, 2, 1), padding)
+        pads = [(padding, padding)] * 2
+    else:
+        pads = jax.lax.padtype_to_pads((h, w), (3, 3), (2, 2), padding)
+    xp = jnp.pad(x, ((0, 0), *pads, (0, 0)), constant_values=-jnp.inf)
+    ho, wo = (xp.shape[1] - 3) // 2 + 1, (xp.shape[2] - 3) // 2 + 1
+    out = None
+    for i in range(3):
+        for j in range(3):
+            win = jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + 2 * ho - 1, j + 2 * wo - 1, xp.shape[3]),
+                                (1, 2, 2, 1))
+            out = win if out is None else jnp.maximum(out, win)
+    return out
 
 
 # ----------------------------------------------------------------------------------------------- resnet18_gn

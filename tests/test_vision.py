@@ -366,3 +366,20 @@ def test_group_norm_gradient_and_dtype():
     assert nn.group_norm(p, x.astype(jnp.bfloat16), groups=4).dtype == jnp.bfloat16
     with pytest.raises(ValueError, match="cannot be split"):
         nn.group_norm(p, x, groups=3)
+
+
+@pytest.mark.parametrize("padding", [1, "SAME"])  # resnet18_gn (torch padding 1) and resnet26_film (flax SAME)
+def test_max_pool_matches_reduce_window(padding):
+    """The nine-slice max pool equals lax.reduce_window in value and gradient (random data: no ties)."""
+    x = jax.random.normal(jax.random.PRNGKey(0), (2, 14, 11, 3))
+
+    def ref(x):
+        pads = ((0, 0), (1, 1), (1, 1), (0, 0)) if padding == 1 else padding
+        return jax.lax.reduce_window(x, -jnp.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), pads)
+    got = vision._max_pool_3x3_s2(x, padding)
+    assert got.shape == ref(x).shape == (2, 7, 6, 3)
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(ref(x)))
+    w = jax.random.normal(jax.random.PRNGKey(1), got.shape)
+    g_got = jax.grad(lambda x: jnp.sum(vision._max_pool_3x3_s2(x, padding) * w))(x)
+    g_ref = jax.grad(lambda x: jnp.sum(ref(x) * w))(x)
+    np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_ref), atol=1e-6)
