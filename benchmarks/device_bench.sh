@@ -32,10 +32,10 @@ for s in $steps; do
   case $s in
     env) run env 60 python -c "import jax, mujoco, optax, importlib.util as u; from mujoco import mjx; print(jax.__version__, jax.devices(), mujoco.__version__, 'cv2:', u.find_spec('cv2') is not None, 'PIL:', u.find_spec('PIL') is not None)" ;;
     render) run render 90 python benchmarks/render.py --worlds 1 64 1024 --out "$OUT/render.md"; cat "$OUT/render.md" >> "$md" 2>/dev/null ;;
-    train) run train 330 python benchmarks/train_step.py --iters 10 --no-aug-case --case-timeout 100 --reference "$REF" --out "$OUT/train_step.md"; cat "$OUT/train_step.md" >> "$md" 2>/dev/null ;;
-    latency) run latency 150 python benchmarks/latency.py --iters 100 --reference "$REF" --out "$OUT/latency.md"; cat "$OUT/latency.md" >> "$md" 2>/dev/null ;;
+    train) run train 560 python benchmarks/train_step.py --reference "$REF" --out "$OUT/train" --parallel 8 --setup-timeout 300; rm -rf "$OUT/train/logs"; cat "$OUT"/train/train_step.md >> "$md" 2>/dev/null ;;
+    latency) run latency 400 python benchmarks/latency.py --reference "$REF" --out "$OUT/latency" --parallel 8 --setup-timeout 300; rm -rf "$OUT/latency/logs"; cat "$OUT"/latency/latency.md >> "$md" 2>/dev/null ;;
     parity) run parity 90 python benchmarks/parity_dit_policy.py --reference "$REF" --device cuda --out "$OUT/parity.md"; cat "$OUT/parity.md" >> "$md" 2>/dev/null ;;
-    rollout) run rollout 125 python benchmarks/rollout.py --worlds 1 64 1024 --steps 10 --out "$OUT/rollout.md"; cat "$OUT/rollout.md" >> "$md" 2>/dev/null ;;
+    rollout) run rollout 480 python benchmarks/rollout.py --out "$OUT/rollout" --parallel 6 --setup-timeout 330; rm -rf "$OUT/rollout/logs"; cat "$OUT"/rollout/rollout.md >> "$md" 2>/dev/null ;;
     suite) run suite 570 python benchmarks/suite.py --out "$OUT/suite" --reference "$REF" --parallel 6 --setup-timeout 300 --budget-s 330; rm -rf "$OUT/suite/logs"; cat "$OUT"/suite/*.md >> "$md" 2>/dev/null ;;
     *) echo "unknown step $s" ;;
   esac

@@ -58,6 +58,17 @@ def _apply_variant(spec):
         nn.group_norm = _group_norm_two_pass
     if spec.get("attention"):
         nn.ATTENTION_IMPLEMENTATION = spec["attention"]
+    if spec.get("stem") == "direct":
+        from ditjax import vision
+        vision.STEM_SPACE_TO_DEPTH = False
+    if spec.get("pool") == "reduce_window":
+        import jax
+        from ditjax import vision
+
+        def pool(x, padding):  # the max pool ditjax used before the nine-slice version
+            pads = ((0, 0), (padding, padding), (padding, padding), (0, 0)) if isinstance(padding, int) else padding
+            return jax.lax.reduce_window(x, -jax.numpy.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), pads)
+        vision._max_pool_3x3_s2 = pool
 
 
 def _maybe_profile(spec, fn, result):
@@ -472,7 +483,13 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                                 image=img, profile=5), mem=0.18),
                   C("train_bf16_gn_two_pass", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
                                                        image=img, gn="two_pass", label=" (two-pass GroupNorm)"),
-                    mem=0.18)]
+                    mem=0.18),
+                  C("train_bf16_direct_stem", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
+                                                       image=img, stem="direct", label=" (direct 7x7 stem conv)"),
+                    mem=0.18),
+                  C("train_bf16_reduce_window_pool", me, dict(kind="train_ours", preset=pre, dtype="bf16",
+                                                              batch=sc["batch"], image=img, pool="reduce_window",
+                                                              label=" (reduce_window max pool)"), mem=0.18)]
 
         def lat1(name, variant, env=None, **kw):
             return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=1, dtype="bf16",
@@ -550,10 +567,48 @@ def write_tables(results, out: Path):
     (out / "results.json").write_text(json.dumps(results, indent=1))
 
 
+def run_suite(groups, out: Path, *, reference=None, task="aloha_transfer_cube", rollout_steps=20, scale=FULL,
+              patterns=None, parallel=10, mem_budget=0.95, setup_timeout=240.0, budget_s=480.0, hold=None):
+    """Build the cases of `groups` (filtered by glob `patterns`), run them, keep the tables in `out`."""
+    out.mkdir(parents=True, exist_ok=True)
+    todo = cases(groups, reference, task, rollout_steps, scale)
+    if patterns:
+        todo = [c for c in todo if c.name == "peak" or any(fnmatch.fnmatch(c.name, pat) for pat in patterns)]
+    results = []
+
+    def keep(r):
+        results.append(r)
+        write_tables(results, out)
+    harness.run(todo, log_dir=out / "logs", max_parallel=parallel, mem_budget=mem_budget,
+                setup_timeout=setup_timeout, hold=hold, deadline=time.monotonic() + budget_s, on_result=keep)
+    return results
+
+
+def serve_worker() -> bool:
+    """In a worker process (`--worker SPEC`): serve the case and return True."""
+    if "--worker" not in sys.argv:
+        return False
+    spec = json.loads(sys.argv[sys.argv.index("--worker") + 1])
+    harness.serve(SETUPS[spec["kind"]])
+    return True
+
+
+def add_harness_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--budget-s", type=float, default=480, help="start no new wave after this many seconds")
+    p.add_argument("--parallel", type=int, default=10, help="cases compiled at once")
+    p.add_argument("--mem-budget", type=float, default=0.95, help="sum of the wave's device-memory fractions")
+    p.add_argument("--setup-timeout", type=float, default=240)
+    p.add_argument("--hold-file", type=Path, default=None,
+                   help="time nothing while this file exists (other GPU work of the same call is running)")
+
+
+def harness_kwargs(a) -> dict:
+    return dict(parallel=a.parallel, mem_budget=a.mem_budget, setup_timeout=a.setup_timeout, budget_s=a.budget_s,
+                hold=a.hold_file)
+
+
 def main():
-    if "--worker" in sys.argv:
-        spec = json.loads(sys.argv[sys.argv.index("--worker") + 1])
-        harness.serve(SETUPS[spec["kind"]])
+    if serve_worker():
         return
     p = argparse.ArgumentParser()
     p.add_argument("--out", type=Path, required=True)
@@ -561,27 +616,12 @@ def main():
     p.add_argument("--only", nargs="+", default=["train", "latency", "rollout"])
     p.add_argument("--task", default="aloha_transfer_cube")
     p.add_argument("--rollout-steps", type=int, default=20)
-    p.add_argument("--budget-s", type=float, default=480, help="start no new wave after this many seconds")
-    p.add_argument("--parallel", type=int, default=10)
-    p.add_argument("--mem-budget", type=float, default=0.95)
     p.add_argument("--smoke", action="store_true", help="toy sizes (CPU check of the whole suite)")
-    p.add_argument("--setup-timeout", type=float, default=240)
     p.add_argument("--cases", nargs="+", default=None, help="keep only these case names (glob patterns)")
-    p.add_argument("--hold-file", type=Path, default=None,
-                   help="time nothing while this file exists (other GPU work of the same call is running)")
+    add_harness_args(p)
     a = p.parse_args()
-    a.out.mkdir(parents=True, exist_ok=True)
-    todo = cases(a.only, a.reference, a.task, a.rollout_steps, SMOKE if a.smoke else FULL)
-    if a.cases:
-        todo = [c for c in todo if c.name == "peak" or any(fnmatch.fnmatch(c.name, pat) for pat in a.cases)]
-    results = []
-
-    def keep(r):
-        results.append(r)
-        write_tables(results, a.out)
-    harness.run(todo, log_dir=a.out / "logs", max_parallel=a.parallel, mem_budget=a.mem_budget,
-                setup_timeout=a.setup_timeout, hold=a.hold_file,
-                deadline=time.monotonic() + a.budget_s, on_result=keep)
+    run_suite(a.only, a.out, reference=a.reference, task=a.task, rollout_steps=a.rollout_steps,
+              scale=SMOKE if a.smoke else FULL, patterns=a.cases, **harness_kwargs(a))
 
 
 if __name__ == "__main__":

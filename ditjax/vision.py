@@ -170,8 +170,34 @@ def _resnet18_init(key) -> dict:
     return params
 
 
+# The 7x7/2 stem conv sees 3 input channels, a shape tensor-core conv kernels handle badly (the H200 profile
+# of a dit_release step: 2.7 ms forward + 1.6 ms weight gradient for 0.1 TFLOP). STEM_SPACE_TO_DEPTH computes
+# the same conv as a 4x4/1 conv over 2x2 space-to-depth blocks (12 channels); False: the direct conv.
+STEM_SPACE_TO_DEPTH = True
+
+
+def stem_conv_s2d(params, x):
+    """The 7x7 stride-2 padding-3 conv of `params` on x [B, H, W, C] (H, W even), via space-to-depth.
+
+    Padded by 3, output pixel o reads padded rows 2o..2o+6; a zero 8th kernel row makes that 2o..2o+7, which
+    is rows o..o+3 of the 2x2 blocks: a 4x4 VALID conv over [B, H/2+3, W/2+3, 4C] with the kernel regrouped.
+    """
+    b, h, w, c = x.shape
+    k = params["w"].astype(x.dtype)                                   # [7, 7, C, O]
+    o = k.shape[-1]
+    k = jnp.pad(k, ((0, 1), (0, 1), (0, 0), (0, 0)))                  # [8, 8, C, O], zero last row/column
+    k = k.reshape(4, 2, 4, 2, c, o).transpose(0, 2, 1, 3, 4, 5).reshape(4, 4, 4 * c, o)
+    xp = jnp.pad(x, ((0, 0), (3, 3), (3, 3), (0, 0)))
+    hb, wb = (h + 6) // 2, (w + 6) // 2
+    xs = xp.reshape(b, hb, 2, wb, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hb, wb, 4 * c)
+    return nn.conv({"w": k}, xs, stride=1, padding="VALID")
+
+
 def _resnet18_apply(params, x):
-    x = nn.conv(params["conv1"], x, stride=2, padding=3)
+    if STEM_SPACE_TO_DEPTH and x.shape[1] % 2 == 0 and x.shape[2] % 2 == 0:
+        x = stem_conv_s2d(params["conv1"], x)
+    else:
+        x = nn.conv(params["conv1"], x, stride=2, padding=3)
     x = jax.nn.relu(nn.group_norm(params["bn1"], x, groups=_R18_GROUPS))
     x = _max_pool_3x3_s2(x, 1)
     for i, s in enumerate(_R18_STRIDES):

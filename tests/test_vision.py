@@ -383,3 +383,17 @@ def test_max_pool_matches_reduce_window(padding):
     g_got = jax.grad(lambda x: jnp.sum(vision._max_pool_3x3_s2(x, padding) * w))(x)
     g_ref = jax.grad(lambda x: jnp.sum(ref(x) * w))(x)
     np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_ref), atol=1e-6)
+
+
+def test_space_to_depth_stem_equals_the_direct_conv():
+    """The ResNet-18 stem as a 4x4 conv over 2x2 blocks is the 7x7/2 conv: values and weight gradient."""
+    p = nn.conv_init(jax.random.PRNGKey(0), 7, 3, 16)
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 32, 20, 3))
+    direct = nn.conv(p, x, stride=2, padding=3)
+    s2d = vision.stem_conv_s2d(p, x)
+    assert s2d.shape == direct.shape == (2, 16, 10, 16)
+    np.testing.assert_allclose(np.asarray(s2d), np.asarray(direct), atol=1e-5)
+    w = jax.random.normal(jax.random.PRNGKey(2), direct.shape)
+    g_direct = jax.grad(lambda p: jnp.sum(nn.conv(p, x, stride=2, padding=3) * w))(p)["w"]
+    g_s2d = jax.grad(lambda p: jnp.sum(vision.stem_conv_s2d(p, x) * w))(p)["w"]
+    np.testing.assert_allclose(np.asarray(g_s2d), np.asarray(g_direct), atol=1e-4)
