@@ -31,8 +31,8 @@ import jax
 import jax.numpy as jnp
 
 from ditjax import nn
-from ditjax.dit_decoder import (DECODERS, adaln_body, adaln_condition, adaln_modulation, block_apply, block_init,
-                                post_norm_block, post_norm_block_init, split_keys)
+from ditjax.dit_decoder import (DECODERS, MODULATIONS, adaln_body, adaln_condition, adaln_modulation, block_apply,
+                                block_init, post_norm_block, post_norm_block_init, split_keys)
 
 OBS_POS = ("sinusoidal", "learned")
 
@@ -164,19 +164,24 @@ PLANNED_DECODERS = ("adaln_zero", "adaln_nonzero")
 
 
 def decode_plan(params, enc, ts_K, cfg):
-    """The timestep/encoder part of `decode` for timesteps ts_K int32[K]: {"blocks": per block its six
-    modulation vectors, "final": the output head's (shift, scale)}, every array [K, B, d]."""
+    """The timestep/encoder part of `decode` for timesteps ts_K int32[K], packed as one array [K, B, M, d]:
+    per block its six modulation vectors (`MODULATIONS` order), then the output head's shift and scale
+    (M = 6 * blocks + 2). One array, so a sampling loop slices one operand per step instead of M."""
     if cfg.decoder not in PLANNED_DECODERS:
         raise ValueError(f"decode_plan needs an adaLN decoder ({PLANNED_DECODERS}), got {cfg.decoder!r}")
     dtype = enc[-1].dtype
     t_emb_K1D = time_embedding(params["time_net"], ts_K, cfg.time_dim, dtype)[:, None]
-    blocks = [adaln_modulation(p, adaln_condition(t_emb_K1D, enc_i)) for p, enc_i in zip(params["decoder"], enc)]
-    return {"blocks": blocks, "final": final_modulation(params["eps_out"], enc[-1].mean(axis=1) + t_emb_K1D)}
+    vecs = [m for p, enc_i in zip(params["decoder"], enc) for m in adaln_modulation(p, adaln_condition(t_emb_K1D,
+                                                                                                        enc_i))]
+    vecs += list(final_modulation(params["eps_out"], enc[-1].mean(axis=1) + t_emb_K1D))
+    return jnp.stack([v.astype(dtype) for v in vecs], axis=2)
 
 
 def decode_planned(params, noisy_BTA, plan_k, cfg):
-    """`decode` at one sampling step, given that step's slice of `decode_plan` (arrays [B, d]); eval mode."""
-    x = _action_tokens(params, noisy_BTA, plan_k["final"][0].dtype)
-    for p, mods in zip(params["decoder"], plan_k["blocks"]):
+    """`decode` at one sampling step, given that step's slice [B, M, d] of `decode_plan`; eval mode."""
+    n = len(MODULATIONS)
+    x = _action_tokens(params, noisy_BTA, plan_k.dtype)
+    for i, p in enumerate(params["decoder"]):
+        mods = tuple(plan_k[:, n * i + j] for j in range(n))
         x = adaln_body(p, x, mods, heads=cfg.heads, rate=0.0, key=None, train=False)
-    return final_apply(params["eps_out"], x, *plan_k["final"])
+    return final_apply(params["eps_out"], x, plan_k[:, -2], plan_k[:, -1])
