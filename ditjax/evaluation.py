@@ -53,7 +53,7 @@ def load_run(path, *, use_ema: bool = True) -> LoadedRun:
 def check_compatible(cfg, env, where: str = "checkpoint") -> None:
     """Raise MismatchError naming every way the policy config and the env disagree."""
     problems = []
-    known = [env.mj_model.camera(i).name for i in range(env.mj_model.ncam)]
+    known = env.camera_names
     missing = [c for c in cfg.cameras if c not in known]
     if missing:
         problems.append(f"cameras {missing} do not exist in task {env.name} (it has {known})")

@@ -83,7 +83,7 @@ class Env:
                              f"{mj_model.opt.timestep}")
         self.n_substeps = int(round(n_sub))
         self.fps = 1.0 / self.control_dt
-        known = [mj_model.camera(i).name for i in range(mj_model.ncam)]
+        known = self.camera_names
         for cam in self.cameras:
             if cam not in known:
                 raise ValueError(f"unknown camera {cam!r} for {self.name}; available: {known}")
@@ -94,7 +94,13 @@ class Env:
             h, w = self.image_size
             self._renderer = renderer_factory(mj_model, self.cameras, h, w)
 
+    @property
+    def camera_names(self) -> list[str]:
+        """Every camera the task's model defines (those an env or a checkpoint may ask for)."""
+        return [self.mj_model.camera(i).name for i in range(self.mj_model.ncam)]
+
     # ------------------------------------------------------------------ helpers for tasks
+
     def geom_id(self, name: str) -> int:
         return self.mj_model.geom(name).id
 
