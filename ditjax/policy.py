@@ -354,15 +354,19 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
         return value, metrics
 
     def sample(params, obs, key, *, steps: int | None = None, plan: bool = True, unroll: int | bool = 1,
-               vmap_cameras: bool = False):
+               vmap_cameras: bool | None = None):
         """Action chunk [B, chunk, A] (normalised) by K deterministic DDIM steps.
 
         The encoder runs once. plan=True (adaLN decoders) computes every block's modulation for all K steps
         before the loop (`dit.decode_plan`), so each step runs only the blocks' bodies; unroll=True makes the
         K steps one straight-line program (longer compiles; no measured gain yet, see benchmarks/NOTES.md);
-        vmap_cameras: see `obs_encoder_apply`. All keep the numbers of the plain loop (float round-off aside).
+        vmap_cameras: see `obs_encoder_apply`; None (default) vmaps at batch 1 only, where it measured faster
+        (H200: 6.79 against 7.36 ms p50, benchmarks/RESULTS.md) and leaves larger batches, where grouped
+        convolutions are unmeasured, to one tokenizer call per camera. All keep the numbers of the plain loop
+        (float round-off aside).
         """
         n = check_obs(cfg, obs, "obs")
+        vmap_cameras = (n == 1) if vmap_cameras is None else bool(vmap_cameras)
         steps = cfg.sample_steps if steps is None else int(steps)
         k_noise, k_steps = jax.random.split(key)
         p = _cast(params)
