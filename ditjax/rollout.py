@@ -148,8 +148,15 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         ens = jax.vmap(lambda e: ensemble_advance(e, ensemble_m / query_every))(carry.ens) if ensemble == "exp" else carry.ens
         out = {}
         if frames:
-            first = jax.tree_util.tree_map(lambda x: x[:frames], carry.env_state.data)
-            out = {"images": jax.vmap(env.render_images)(first),
+            # At a query step the recorded worlds were just rendered for the policy: reuse those images.
+            def fresh():
+                return {c: carry.env_state.obs["images"][c][:frames] for c in env.cameras}
+
+            def render():
+                return jax.vmap(env.render_images)(jax.tree_util.tree_map(lambda x: x[:frames],
+                                                                          carry.env_state.data))
+            images = fresh() if query_every == 1 else jax.lax.cond(t % query_every == 0, fresh, render)
+            out = {"images": images,
                    "proprio": carry.env_state.obs["proprio"][:frames], "action": action[:frames]}
         carry = Carry(env_state, ens, carry.chunk_BHA, carry.since_query + 1, done, success, progress, length,
                       diverged, carry.key)
