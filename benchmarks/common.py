@@ -191,6 +191,16 @@ def kernel_class(name: str) -> str:
     return "other"
 
 
+def busy_time(spans) -> float:
+    """Length of the union of (start, end) intervals: kernels overlapping on several streams count once."""
+    busy, end = 0.0, float("-inf")
+    for s, t in sorted(spans):
+        if t > end:
+            busy += t - max(s, end)
+            end = t
+    return busy
+
+
 def kernel_profile(fn, iters: int, trace_dir: str, top: int = 20) -> dict:
     """GPU kernel time of `iters` calls of fn() (after it has run once), from a jax.profiler trace.
 
@@ -225,12 +235,7 @@ def kernel_profile(fn, iters: int, trace_dir: str, top: int = 20) -> dict:
                 kernels[e.name][0] += e.duration_ns
                 kernels[e.name][1] += 1
                 spans.append((e.start_ns, e.start_ns + e.duration_ns))
-    spans.sort()
-    busy, end = 0.0, -1.0
-    for s, t in spans:  # union of intervals: overlapping streams count once
-        if t > end:
-            busy += t - max(s, end)
-            end = t
+    busy = busy_time(spans)
     per = 1e6 * iters  # ns per call -> ms per call
     classes = {}
     for name, (ns, _) in kernels.items():

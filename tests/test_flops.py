@@ -1,4 +1,5 @@
-"""The benchmarks' FLOP counter (benchmarks/common.py: jaxpr_flops) on hand-countable programs."""
+"""The benchmarks' tooling (benchmarks/common.py): the FLOP counter on hand-countable programs and the
+kernel-profile helpers."""
 
 import sys
 from pathlib import Path
@@ -7,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from common import jaxpr_flops  # noqa: E402
+from common import busy_time, jaxpr_flops, kernel_class  # noqa: E402
 
 
 def test_matmul_conv_scan_cond_and_grad_counts():
@@ -30,3 +31,14 @@ def test_matmul_conv_scan_cond_and_grad_counts():
     # forward + backward of a matmul: 3 matmuls of the same size (y, dL/dx; x's gradient only)
     assert jaxpr_flops(jax.grad(lambda x, y: (x @ y).sum()), a, b) == 2 * (2 * 4 * 8 * 16)
     assert jaxpr_flops(jax.grad(lambda x, y: (x @ y).sum(), argnums=(0, 1)), a, b) == 3 * (2 * 4 * 8 * 16)
+
+
+def test_kernel_profile_helpers():
+    # overlapping kernels on two streams count once; gaps do not count
+    assert busy_time([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
+    assert busy_time([]) == 0
+    # XLA fusion names that merely contain "convert" are not convolutions
+    assert kernel_class("loop_compare_convert_select_fusion") == "loop/elementwise fusion"
+    assert kernel_class("sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32") == "convolution (cuDNN)"
+    assert kernel_class("nvjet_sm90_tst_128x232_64x4_2x1_v_bz_coopA_NNT") == "matmul (cuBLAS/cutlass)"
+    assert kernel_class("input_reduce_fusion_104") == "reduction fusion (norm statistics, sums)"
