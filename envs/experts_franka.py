@@ -119,15 +119,19 @@ def _make(env, build: Callable, held: Callable) -> Expert:
     def act(plan, state):
         t = plan.t
         anchor = jnp.where(t < plan.freeze, live_anchor(state), plan.anchor)
-        p_now, yaw_now, _ = _interp(plan, t, anchor)
-        p_next, yaw_next, grip = _interp(plan, t + 1.0, anchor)
         ee, rot = env.ee_pose(state.data)
+        p_now, yaw_now, _ = _interp(plan, t, anchor)
+        lag = jnp.linalg.norm(p_now - ee)
+        rate = jnp.where(lag < LAG_OK, 1.0, jnp.where(lag < LAG_SLOW, 0.5, 0.0))
+        # The target of this step is where the clock will actually be, and the feed-forward is the
+        # target's motion at that rate: with a full-rate feed-forward on a stopped clock, a hand that
+        # ran ahead of its target by 1/(POS_GAIN dt) steps' travel gets a zero command and the plan
+        # never resumes (seen on fast approach segments).
+        p_next, yaw_next, grip = _interp(plan, t + rate, anchor)
         lin = (p_next - p_now) / dt + POS_GAIN * (p_next - ee)
         target_rot = franka.rot_z(yaw_next) @ jnp.asarray(franka.DOWN_ROT)
         ang = (yaw_next - yaw_now) / dt * jnp.array([0.0, 0.0, 1.0]) + ROT_GAIN * franka.rotation_error(rot, target_rot)
         action = franka.clip_action(jnp.concatenate([lin, ang, grip[None]]))
-        lag = jnp.linalg.norm(p_now - ee)
-        rate = jnp.where(lag < LAG_OK, 1.0, jnp.where(lag < LAG_SLOW, 0.5, 0.0))
         return action, plan.replace(anchor=anchor, t=plan.t + rate)
 
     return Expert(init=init, act=act)

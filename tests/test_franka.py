@@ -289,3 +289,26 @@ def test_expert_actions_valid_and_varied(rollout):
     assert np.unique(first_close).size > 10
     assert traj["progress"].min() >= 0 and traj["progress"].max() <= 1
     np.testing.assert_allclose(traj["progress"][success == 1, -1], 1.0)
+
+
+def test_expert_plan_clock_does_not_stall():
+    """Regression: on a fast approach the hand could run ahead of its target, the plan clock stopped, and
+    a full-step feed-forward cancelled the pull back, so the arm froze for the rest of the episode (72 of
+    200 franka_wipe seeds, 7 of franka_toast). Seeds 0 and 4 of the success test's split froze with the
+    clock at 13 and 8.5 steps; now it keeps pace (measured 56 and 59 after 60 steps)."""
+    env = make_env("franka_wipe")
+    expert = experts_franka.make_franka_expert(env)
+    keys = jax.random.split(jax.random.PRNGKey(2024), SEEDS)[jnp.array([0, 4])]
+
+    def clock(key):
+        k_reset, k_plan = jax.random.split(key)
+        state = env.reset(k_reset)
+
+        def body(carry, _):
+            state, plan = carry
+            action, plan = expert.act(plan, state)
+            return (env.step(state, action), plan), plan.t
+        return jax.lax.scan(body, (state, expert.init(k_plan, state)), None, length=60)[1]
+    t = np.asarray(jax.jit(jax.vmap(clock))(keys))
+    assert np.all(np.diff(t, axis=1) >= 0)
+    assert np.all(t[:, -1] >= 40), f"plan clock after 60 steps: {t[:, -1]}"
