@@ -385,6 +385,7 @@ def setup_sequential(spec):
     from mujoco import mjx
     import envs
     import ditjax
+    from envs.aloha import qpos_to_proprio
     from envs.render import make_renderer
     task, steps, size = spec["task"], spec["steps"], spec.get("image", 224)
     env = envs.make(task, cameras=())
@@ -398,7 +399,7 @@ def setup_sequential(spec):
     render = jax.jit(lambda arrays: renderer(types.SimpleNamespace(**arrays)).rgb)
     sample = jax.jit(policy.sample)
     ctrl = jax.jit(env._ctrl)
-    proprio = jax.jit(lambda qpos: env._proprio(types.SimpleNamespace(qpos=qpos)))
+    proprio = jax.jit(qpos_to_proprio)  # the ALOHA envs' proprio is a function of qpos alone
     m = env.mj_model
     d = mujoco.MjData(m)
     mjx.get_data_into(d, m, jax.jit(env.reset)(jax.random.PRNGKey(0)).data)
