@@ -239,7 +239,8 @@ def kernel_profile(fn, iters: int, trace_dir: str, top: int = 20) -> dict:
     per = 1e6 * iters  # ns per call -> ms per call
     classes = {}
     for name, (ns, _) in kernels.items():
-        classes[kernel_class(name)] = classes.get(kernel_class(name), 0.0) + ns / per
+        cls = kernel_class(name)
+        classes[cls] = classes.get(cls, 0.0) + ns / per
     ranked = sorted(kernels.items(), key=lambda kv: -kv[1][0])[:top]
     return {"wall_ms": wall * 1e3 / iters, "busy_ms": busy / per, "kernels_per_call": len(spans) / iters,
             "gpu_lines": sorted(names)[:12],

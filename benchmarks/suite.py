@@ -467,7 +467,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
             return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
                                     variant=variant, **kw), mem=0.03 if batch == 1 else 0.06)
         second += [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False),
-                   lat("lat_b1_default", 1, "bf16", "plan (default)"),
+                   lat("lat_b1_default", 1, "bf16", "plan (default)", profile=20),
                    lat("lat_b1_unroll", 1, "bf16", "plan + unroll", unroll=True),
                    lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True),
                    lat("lat_b1_cudnn", 1, "bf16", "plan + cuDNN attention", attention="cudnn"),
@@ -480,7 +480,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         extras += [lat("lat_b1_f32", 1, "f32", "plan (default)"),
                    lat("lat_bN_f32", sc["lat_batch"], "f32", "plan (default)")]
     if "profile" in groups:  # the profiles and A/B variants that explain the train and latency rows
-        first += [C("prof_train_bf16", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
+        first += [C("train_ours_bf16", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
                                                 image=img, profile=5), mem=0.18),
                   C("train_bf16_gn_two_pass", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
                                                        image=img, gn="two_pass", label=" (two-pass GroupNorm)"),
@@ -497,7 +497,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                     variant=variant, **kw), mem=0.03, env=env or {})
         graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
                                "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
-        first += [lat1("prof_lat_b1", "plan (default)", profile=20),
+        first += [lat1("lat_b1_default", "plan (default)", profile=20),
                   lat1("lat_b1_plain", "plain loop", plan=False),
                   lat1("lat_b1_unroll", "plan + unroll", unroll=True),
                   lat1("lat_b1_vmapcams", "plan + vmapped cameras", vmap_cameras=True),
@@ -516,7 +516,11 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                 mem=0.3 if n >= 1024 else 0.05))
         second.append(C("roll_sequential", me, dict(kind="sequential", task=task, steps=roll_steps, image=img,
                                                      preset=pre), mem=0.04))
-    return first + second + extras
+    # The train/latency groups and the profile group share cases (same name, same spec): keep each once.
+    unique = {}
+    for c in first + second + extras:
+        unique.setdefault(c.name, c)
+    return list(unique.values())
 
 
 # ----------------------------------------------------------------------------------------------- tables
