@@ -56,6 +56,8 @@ def _apply_variant(spec):
     from ditjax import nn
     if spec.get("gn") == "two_pass":
         nn.group_norm = _group_norm_two_pass
+    if spec.get("gn") == "custom_vjp":
+        nn.GROUP_NORM_GRADIENT = "custom_vjp"
     if spec.get("attention"):
         nn.ATTENTION_IMPLEMENTATION = spec["attention"]
     if spec.get("stem") == "direct":
@@ -485,6 +487,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   C("train_bf16_gn_two_pass", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
                                                        image=img, gn="two_pass", label=" (two-pass GroupNorm)"),
                     mem=0.18),
+                  C("train_bf16_gn_custom_vjp", me, dict(kind="train_ours", preset=pre, dtype="bf16",
+                                                         batch=sc["batch"], image=img, gn="custom_vjp",
+                                                         label=" (GroupNorm hand-written backward)"), mem=0.18),
                   C("train_bf16_direct_stem", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
                                                        image=img, stem="direct", label=" (direct 7x7 stem conv)"),
                     mem=0.18),

@@ -8,6 +8,7 @@ Norms compute their statistics in float32 and return the input dtype, so bf16 co
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from typing import Callable
@@ -153,28 +154,89 @@ def group_norm_init(c: int) -> Params:
     return {"scale": jnp.ones((c,), jnp.float32), "bias": jnp.zeros((c,), jnp.float32)}
 
 
+# How `group_norm` is differentiated: "autodiff" (JAX differentiates the forward below) or "custom_vjp" (a
+# hand-written backward: one fused reduction of dy and dy * (x - mean) per channel, then one elementwise pass).
+# A process-wide switch, so benchmarks can compare both; the numbers agree to float round-off.
+GROUP_NORM_GRADIENT = "autodiff"
+
+
+def _group_norm_stats(x, groups: int, eps: float):
+    """float32 x [N, H, W, C] -> per-(sample, group) mean and 1/std, [N, G], from one pass: E[d] and E[d^2]
+    together, d = x minus one sample of its group. The shift (a constant, so the gradient is unchanged) keeps
+    E[d^2] - E[d]^2 from cancelling when the mean is large against the spread."""
+    n, h, w, c = x.shape
+    xg = x.reshape(n, h * w, groups, c // groups)
+    shift = jax.lax.stop_gradient(xg[:, :1, :, :1])
+    d = xg - shift
+    d_mean = d.mean(axis=(1, 3))
+    var = jnp.maximum(jnp.square(d).mean(axis=(1, 3)) - jnp.square(d_mean), 0.0)
+    return d_mean + shift[:, 0, :, 0], jax.lax.rsqrt(var + eps)
+
+
+def _per_channel(v_NG, c: int):
+    """[N, G] -> [N, 1, 1, C], each group's value repeated over its channels."""
+    n, g = v_NG.shape
+    return jnp.broadcast_to(v_NG[:, :, None], (n, g, c // g)).reshape(n, 1, 1, c)
+
+
+def _group_norm_forward(scale, bias, x_NHWC, groups, eps):
+    n, h, w, c = x_NHWC.shape
+    x = x_NHWC.astype(jnp.float32)
+    mean, rstd = _group_norm_stats(x, groups, eps)
+    a = _per_channel(rstd, c) * scale                    # y = x * a + b: one per-(sample, channel) scale, shift
+    b = bias - _per_channel(mean, c) * a
+    return (x * a + b).astype(x_NHWC.dtype), (mean, rstd)
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
+def _group_norm_custom(scale, bias, x_NHWC, groups, eps):
+    return _group_norm_forward(scale, bias, x_NHWC, groups, eps)[0]
+
+
+def _group_norm_custom_fwd(scale, bias, x_NHWC, groups, eps):
+    y, (mean, rstd) = _group_norm_forward(scale, bias, x_NHWC, groups, eps)
+    return y, (scale, x_NHWC, mean, rstd)       # x in its own dtype: the same bytes autodiff would keep
+
+
+def _group_norm_custom_bwd(groups, eps, res, dy_NHWC):
+    """With xhat = (x - mean) * rstd and y = xhat * scale + bias, per (sample, group) over its m elements:
+    dx = rstd * (dxhat - mean(dxhat) - xhat * mean(dxhat * xhat)), dxhat = dy * scale. Both means come from
+    S1 = sum_hw dy and S2 = sum_hw dy * (x - mean) per (sample, channel): one fused reduction."""
+    scale, x_NHWC, mean, rstd = res
+    n, h, w, c = x_NHWC.shape
+    dy = dy_NHWC.astype(jnp.float32)
+    xc = x_NHWC.astype(jnp.float32) - _per_channel(mean, c)
+    s1 = dy.sum(axis=(1, 2))                                                  # [N, C]
+    s2 = (dy * xc).sum(axis=(1, 2))
+    rstd_c = _per_channel(rstd, c)[:, 0, 0]                                   # [N, C]
+    d_bias = s1.sum(axis=0)
+    d_scale = (s2 * rstd_c).sum(axis=0)
+    m = h * w * (c // groups)
+    m1 = (s1 * scale).reshape(n, groups, -1).sum(axis=2) / m                  # mean(dxhat)          [N, G]
+    m2 = (s2 * scale).reshape(n, groups, -1).sum(axis=2) * rstd / m           # mean(dxhat * xhat)
+    dx = (dy * (rstd_c * scale)[:, None, None] - _per_channel(rstd * rstd * m2, c) * xc
+          - _per_channel(rstd * m1, c))
+    return d_scale.astype(scale.dtype), d_bias.astype(scale.dtype), dx.astype(x_NHWC.dtype)
+
+
+_group_norm_custom.defvjp(_group_norm_custom_fwd, _group_norm_custom_bwd)
+
+
 def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5):
     """GroupNorm over NHWC activations (channels split into `groups` contiguous groups, as PyTorch).
 
-    Statistics in float32 from one pass (E[d] and E[d^2] together, d = x minus one sample of its group, which
-    XLA reduces in one fused kernel), and the normalisation folded into one per-(sample, channel) scale and
-    shift, y = x * a + b: the activation is read twice instead of three times (the op is memory-bound).
+    Statistics in float32 from one pass (`_group_norm_stats`, which XLA reduces in one fused kernel), and the
+    normalisation folded into one per-(sample, channel) scale and shift, y = x * a + b: the activation is read
+    twice instead of three times (the op is memory-bound). The gradient: see GROUP_NORM_GRADIENT.
     """
-    n, h, w, c = x_NHWC.shape
+    c = x_NHWC.shape[-1]
     if c % groups:
         raise ValueError(f"group_norm: {c} channels cannot be split into {groups} groups")
-    x = x_NHWC.astype(jnp.float32)
-    xg = x.reshape(n, h * w, groups, c // groups)
-    # Shifted sums: subtracting one sample of each group (a constant, so the gradient is unchanged) keeps
-    # E[d^2] - E[d]^2 from cancelling when the mean is large against the spread.
-    shift = jax.lax.stop_gradient(xg[:, :1, :, :1])
-    d = xg - shift
-    d_mean = d.mean(axis=(1, 3))                                              # [N, G]
-    var = jnp.maximum(jnp.square(d).mean(axis=(1, 3)) - jnp.square(d_mean), 0.0)
-    mean = d_mean + shift[:, 0, :, 0]
-    a = jax.lax.rsqrt(var + eps)[:, :, None] * params["scale"].reshape(groups, -1)    # [N, G, C/G]
-    b = params["bias"].reshape(groups, -1) - mean[:, :, None] * a
-    return (x * a.reshape(n, 1, 1, c) + b.reshape(n, 1, 1, c)).astype(x_NHWC.dtype)
+    if GROUP_NORM_GRADIENT == "custom_vjp":
+        return _group_norm_custom(params["scale"], params["bias"], x_NHWC, groups, eps)
+    if GROUP_NORM_GRADIENT != "autodiff":
+        raise ValueError(f"nn.GROUP_NORM_GRADIENT must be 'autodiff' or 'custom_vjp', got {GROUP_NORM_GRADIENT!r}")
+    return _group_norm_forward(params["scale"], params["bias"], x_NHWC, groups, eps)[0]
 
 
 # ----------------------------------------------------------------------------------------------- dropout

@@ -368,6 +368,40 @@ def test_group_norm_gradient_and_dtype():
         nn.group_norm(p, x, groups=3)
 
 
+@pytest.mark.parametrize("offset", [0.0, 20.0])
+def test_group_norm_custom_vjp_matches_autodiff(offset, monkeypatch):
+    """The hand-written backward gives autodiff's gradients for x, scale and bias (f32 and bf16 inputs, a
+    large mean too) and leaves the forward unchanged."""
+    rng = np.random.default_rng(2)
+    x = jnp.asarray(rng.normal(size=(3, 5, 4, 32)) * 0.5 + offset, jnp.float32)
+    p = {"scale": jnp.asarray(rng.normal(size=32), jnp.float32), "bias": jnp.asarray(rng.normal(size=32),
+                                                                                    jnp.float32)}
+    w = jnp.asarray(rng.normal(size=x.shape), jnp.float32)
+
+    def run(impl, dtype):
+        monkeypatch.setattr(nn, "GROUP_NORM_GRADIENT", impl)
+        f = lambda p, x: jnp.sum(jax.nn.relu(nn.group_norm(p, x, groups=8)).astype(jnp.float32) * w)
+        return jax.jit(jax.value_and_grad(f, argnums=(0, 1)))(p, x.astype(dtype))
+    for dtype, tol in ((jnp.float32, 2e-4), (jnp.bfloat16, 3e-2)):
+        (v_want, (gp_want, gx_want)), (v_got, (gp_got, gx_got)) = run("autodiff", dtype), run("custom_vjp", dtype)
+        assert gx_got.dtype == dtype
+        np.testing.assert_allclose(float(v_got), float(v_want), rtol=1e-5)
+        scale_ref = float(np.abs(np.asarray(gx_want, np.float32)).max())
+        np.testing.assert_allclose(np.asarray(gx_got, np.float32), np.asarray(gx_want, np.float32),
+                                   atol=tol * scale_ref)
+        for k in ("scale", "bias"):
+            np.testing.assert_allclose(np.asarray(gp_got[k]), np.asarray(gp_want[k]),
+                                       atol=tol * float(np.abs(np.asarray(gp_want[k])).max()))
+    # the gradient of a GroupNorm output is orthogonal to shifting one group of x (it is shift-invariant)
+    monkeypatch.setattr(nn, "GROUP_NORM_GRADIENT", "custom_vjp")
+    gx = jax.grad(lambda x: jnp.sum(nn.group_norm(p, x, groups=8) * w))(x)
+    per_group = np.asarray(gx).reshape(3, 20, 8, 4).sum(axis=(1, 3))
+    np.testing.assert_allclose(per_group, 0, atol=1e-3 * float(np.abs(np.asarray(gx)).max()) * 80)
+    monkeypatch.setattr(nn, "GROUP_NORM_GRADIENT", "fused")
+    with pytest.raises(ValueError, match="GROUP_NORM_GRADIENT"):
+        nn.group_norm(p, x, groups=8)
+
+
 @pytest.mark.parametrize("padding", [1, "SAME"])  # resnet18_gn (torch padding 1) and resnet26_film (flax SAME)
 def test_max_pool_matches_reduce_window(padding):
     """The nine-slice max pool equals lax.reduce_window in value and gradient (random data: no ties)."""
