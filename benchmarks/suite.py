@@ -512,9 +512,11 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
     if "rollout" in groups:
         def mode(label, worlds, **kw):
             return dict(label=label, task=task, worlds=worlds, steps=roll_steps, image=img, preset=pre, **kw)
-        small = [mode("physics", n, mode="physics") for n in sc["physics_worlds"]]
-        small += [mode("physics+render (3 cams)", n, mode="render") for n in sc["worlds"]]
-        second.append(C("roll_physics_render", me, dict(kind="rollout", modes=small), mem=0.1))
+        # two workers, so the seven small programs compile in two processes rather than one after another
+        second.append(C("roll_physics", me, dict(kind="rollout", modes=[
+            mode("physics", n, mode="physics") for n in sc["physics_worlds"]]), mem=0.05))
+        second.append(C("roll_physics_render", me, dict(kind="rollout", modes=[
+            mode("physics+render (3 cams)", n, mode="render") for n in sc["worlds"]]), mem=0.1))
         for n in sc["worlds"]:
             second.append(C(f"roll_policy_{n}", me, dict(kind="rollout", modes=[
                 mode(f"physics+render+policy q={q}", n, mode="policy", q=q) for q in (1, 10)]),
