@@ -517,10 +517,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
             mode("physics", n, mode="physics") for n in sc["physics_worlds"]]), mem=0.05))
         second.append(C("roll_physics_render", me, dict(kind="rollout", modes=[
             mode("physics+render (3 cams)", n, mode="render") for n in sc["worlds"]]), mem=0.1))
-        for n in sc["worlds"]:
-            second.append(C(f"roll_policy_{n}", me, dict(kind="rollout", modes=[
-                mode(f"physics+render+policy q={q}", n, mode="policy", q=q) for q in (1, 10)]),
-                mem=0.3 if n >= 1024 else 0.05))
+        for n in sc["worlds"]:  # one program per worker: each compiles the whole policy + physics + renderer
+            for q in (1, 10):
+                second.append(C(f"roll_policy_{n}_q{q}", me, dict(kind="rollout", modes=[
+                    mode(f"physics+render+policy q={q}", n, mode="policy", q=q)]), mem=0.3 if n >= 1024 else 0.05))
         second.append(C("roll_sequential", me, dict(kind="sequential", task=task, steps=roll_steps, image=img,
                                                      preset=pre), mem=0.04))
     # The train/latency groups and the profile group share cases (same name, same spec): keep each once.
