@@ -35,11 +35,15 @@ def parse_args(argv=None):
     p.add_argument("--mcap", action="store_true", help="also write the video episodes as MCAP files")
     p.add_argument("--text-encoder", default=None, help="override the runs' instruction encoder")
     p.add_argument("--out", type=Path, default=None, help="report folder (default: FIRST_RUN/eval_<task>)")
+    p.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                   help="persistent XLA compilation cache (default: $DITJAX_COMPILE_CACHE or ~/.cache/ditjax/xla)")
     return p.parse_args(argv)
 
 
 def main(argv=None):
     args = parse_args(argv)
+    from ditjax import compile_cache
+    compile_cache.enable(args.compile_cache)
     import jax
     import numpy as np
     from tqdm import tqdm

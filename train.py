@@ -56,6 +56,8 @@ def parse_args(argv=None):
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any PolicyConfig or TrainConfig field (JSON value), repeatable")
     p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--compile-cache", default=None, metavar="DIR|off",
+                   help="persistent XLA compilation cache (default: $DITJAX_COMPILE_CACHE or ~/.cache/ditjax/xla)")
     return p.parse_args(argv)
 
 
@@ -100,6 +102,8 @@ def ensure_default_data(path: Path) -> Path:
 
 def main(argv=None):
     args = parse_args(argv)
+    from ditjax import compile_cache
+    compile_cache.enable(args.compile_cache)
     from ditjax.train import TrainConfig, maybe_initialize_distributed
     maybe_initialize_distributed()
     import ditjax
