@@ -179,33 +179,45 @@ def _per_channel(v_NG, c: int):
     return jnp.broadcast_to(v_NG[:, :, None], (n, g, c // g)).reshape(n, 1, 1, c)
 
 
+def _group_norm_affine(scale, bias, mean, rstd, c: int):
+    """y = x * a + b: the normalisation and the affine part as one per-(sample, channel) scale and shift."""
+    a = _per_channel(rstd, c) * scale
+    return a, bias - _per_channel(mean, c) * a
+
+
 def _group_norm_forward(scale, bias, x_NHWC, groups, eps):
-    n, h, w, c = x_NHWC.shape
     x = x_NHWC.astype(jnp.float32)
     mean, rstd = _group_norm_stats(x, groups, eps)
-    a = _per_channel(rstd, c) * scale                    # y = x * a + b: one per-(sample, channel) scale, shift
-    b = bias - _per_channel(mean, c) * a
+    a, b = _group_norm_affine(scale, bias, mean, rstd, x.shape[-1])
     return (x * a + b).astype(x_NHWC.dtype), (mean, rstd)
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4))
-def _group_norm_custom(scale, bias, x_NHWC, groups, eps):
-    return _group_norm_forward(scale, bias, x_NHWC, groups, eps)[0]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(3, 4, 5))
+def _group_norm_custom(scale, bias, x_NHWC, groups, eps, relu):
+    y = _group_norm_forward(scale, bias, x_NHWC, groups, eps)[0]
+    return jax.nn.relu(y) if relu else y
 
 
-def _group_norm_custom_fwd(scale, bias, x_NHWC, groups, eps):
+def _group_norm_custom_fwd(scale, bias, x_NHWC, groups, eps, relu):
     y, (mean, rstd) = _group_norm_forward(scale, bias, x_NHWC, groups, eps)
-    return y, (scale, x_NHWC, mean, rstd)       # x in its own dtype: the same bytes autodiff would keep
+    # Only x (in its own dtype) and the [N, G] statistics are kept: with relu, its mask is recomputed from
+    # them in the backward pass instead of keeping the output as well.
+    return (jax.nn.relu(y) if relu else y), (scale, bias, x_NHWC, mean, rstd)
 
 
-def _group_norm_custom_bwd(groups, eps, res, dy_NHWC):
+def _group_norm_custom_bwd(groups, eps, relu, res, dy_NHWC):
     """With xhat = (x - mean) * rstd and y = xhat * scale + bias, per (sample, group) over its m elements:
     dx = rstd * (dxhat - mean(dxhat) - xhat * mean(dxhat * xhat)), dxhat = dy * scale. Both means come from
-    S1 = sum_hw dy and S2 = sum_hw dy * (x - mean) per (sample, channel): one fused reduction."""
-    scale, x_NHWC, mean, rstd = res
+    S1 = sum_hw dy and S2 = sum_hw dy * (x - mean) per (sample, channel): one fused reduction. With relu, dy
+    is first zeroed where the normalised value was not positive."""
+    scale, bias, x_NHWC, mean, rstd = res
     n, h, w, c = x_NHWC.shape
     dy = dy_NHWC.astype(jnp.float32)
-    xc = x_NHWC.astype(jnp.float32) - _per_channel(mean, c)
+    x = x_NHWC.astype(jnp.float32)
+    if relu:  # the same rounding as the forward, so the mask matches the output's zeros exactly
+        a, b = _group_norm_affine(scale, bias, mean, rstd, c)
+        dy = jnp.where((x * a + b).astype(x_NHWC.dtype) > 0, dy, 0.0)
+    xc = x - _per_channel(mean, c)
     s1 = dy.sum(axis=(1, 2))                                                  # [N, C]
     s2 = (dy * xc).sum(axis=(1, 2))
     rstd_c = _per_channel(rstd, c)[:, 0, 0]                                   # [N, C]
@@ -216,14 +228,15 @@ def _group_norm_custom_bwd(groups, eps, res, dy_NHWC):
     m2 = (s2 * scale).reshape(n, groups, -1).sum(axis=2) * rstd / m           # mean(dxhat * xhat)
     dx = (dy * (rstd_c * scale)[:, None, None] - _per_channel(rstd * rstd * m2, c) * xc
           - _per_channel(rstd * m1, c))
-    return d_scale.astype(scale.dtype), d_bias.astype(scale.dtype), dx.astype(x_NHWC.dtype)
+    return d_scale.astype(scale.dtype), d_bias.astype(bias.dtype), dx.astype(x_NHWC.dtype)
 
 
 _group_norm_custom.defvjp(_group_norm_custom_fwd, _group_norm_custom_bwd)
 
 
-def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5):
-    """GroupNorm over NHWC activations (channels split into `groups` contiguous groups, as PyTorch).
+def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5, relu: bool = False):
+    """GroupNorm over NHWC activations (channels split into `groups` contiguous groups, as PyTorch); relu=True
+    returns relu(GroupNorm(x)), which the hand-written backward differentiates in the same pass.
 
     Statistics in float32 from one pass (`_group_norm_stats`, which XLA reduces in one fused kernel), and the
     normalisation folded into one per-(sample, channel) scale and shift, y = x * a + b: the activation is read
@@ -233,10 +246,11 @@ def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5):
     if c % groups:
         raise ValueError(f"group_norm: {c} channels cannot be split into {groups} groups")
     if GROUP_NORM_GRADIENT == "custom_vjp":
-        return _group_norm_custom(params["scale"], params["bias"], x_NHWC, groups, eps)
+        return _group_norm_custom(params["scale"], params["bias"], x_NHWC, groups, eps, bool(relu))
     if GROUP_NORM_GRADIENT != "autodiff":
         raise ValueError(f"nn.GROUP_NORM_GRADIENT must be 'autodiff' or 'custom_vjp', got {GROUP_NORM_GRADIENT!r}")
-    return _group_norm_forward(params["scale"], params["bias"], x_NHWC, groups, eps)[0]
+    y = _group_norm_forward(params["scale"], params["bias"], x_NHWC, groups, eps)[0]
+    return jax.nn.relu(y) if relu else y
 
 
 # ----------------------------------------------------------------------------------------------- dropout

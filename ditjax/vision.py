@@ -148,7 +148,7 @@ def _basic_block_init(key, c_in: int, c_out: int, stride: int) -> dict:
 
 def _basic_block(p, x, stride: int):
     out = nn.conv(p["conv1"], x, stride=stride, padding=1)
-    out = jax.nn.relu(nn.group_norm(p["bn1"], out, groups=_R18_GROUPS))
+    out = nn.group_norm(p["bn1"], out, groups=_R18_GROUPS, relu=True)
     out = nn.group_norm(p["bn2"], nn.conv(p["conv2"], out, padding=1), groups=_R18_GROUPS)
     if "downsample" in p:
         x = nn.conv(p["downsample"]["conv"], x, stride=stride, padding=0)
@@ -198,7 +198,7 @@ def _resnet18_apply(params, x):
         x = stem_conv_s2d(params["conv1"], x)
     else:
         x = nn.conv(params["conv1"], x, stride=2, padding=3)
-    x = jax.nn.relu(nn.group_norm(params["bn1"], x, groups=_R18_GROUPS))
+    x = nn.group_norm(params["bn1"], x, groups=_R18_GROUPS, relu=True)
     x = _max_pool_3x3_s2(x, 1)
     for i, s in enumerate(_R18_STRIDES):
         for j, block in enumerate(params[f"layer{i + 1}"]):
@@ -208,8 +208,8 @@ def _resnet18_apply(params, x):
 
 # ----------------------------------------------------------------------------------------------- resnet26_film
 
-def _gn26(p, x):
-    return nn.group_norm(p, x, groups=_R26_GROUPS, eps=_R26_EPS)
+def _gn26(p, x, relu: bool = False):
+    return nn.group_norm(p, x, groups=_R26_GROUPS, eps=_R26_EPS, relu=relu)
 
 
 def _bottleneck_init(key, c_in: int, width: int, stride: int) -> dict:
@@ -230,8 +230,8 @@ def _bottleneck(p, x, stride: int):
     residual = x
     if "conv_proj" in p:
         residual = _gn26(p["gn_proj"], nn.ws_conv(p["conv_proj"], x, stride=stride, padding="SAME"))
-    y = jax.nn.relu(_gn26(p["gn1"], nn.ws_conv(p["conv1"], x)))
-    y = jax.nn.relu(_gn26(p["gn2"], nn.ws_conv(p["conv2"], y, stride=stride, padding="SAME")))
+    y = _gn26(p["gn1"], nn.ws_conv(p["conv1"], x), relu=True)
+    y = _gn26(p["gn2"], nn.ws_conv(p["conv2"], y, stride=stride, padding="SAME"), relu=True)
     y = _gn26(p["gn3"], nn.ws_conv(p["conv3"], y))
     return jax.nn.relu(residual + y)
 
@@ -252,7 +252,7 @@ def _resnet26_init(key, goal_dim: int) -> dict:
 
 def _resnet26_apply(params, x, goal_BG):
     x = nn.ws_conv(params["conv_root"], x, stride=2, padding="SAME")
-    x = jax.nn.relu(_gn26(params["gn_root"], x))
+    x = _gn26(params["gn_root"], x, relu=True)
     x = _max_pool_3x3_s2(x, "SAME")
     for i in range(len(_R26_WIDTHS)):
         name = f"block{i + 1}"
@@ -280,7 +280,7 @@ def _conv_stem_init(key, goal_dim: int | None) -> dict:
 def _conv_stem_apply(params, x, goal_BG):
     for layer in params["stem"]:
         x = nn.ws_conv(layer["conv"], x, stride=2, padding=1)
-        x = jax.nn.relu(nn.group_norm(layer["gn"], x, groups=_R26_GROUPS, eps=_R26_EPS))
+        x = nn.group_norm(layer["gn"], x, groups=_R26_GROUPS, eps=_R26_EPS, relu=True)
     x = nn.conv(params["embed"], x, stride=_STEM_PATCH, padding="VALID")
     if "film" in params:
         x = nn.film(params["film"]["embed"], x, goal_BG)

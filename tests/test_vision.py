@@ -134,6 +134,31 @@ def test_grad_is_finite_and_reaches_the_stem(params):
     assert float(jnp.abs(grads["layer1"][0]["bn1"]["scale"]).max()) > 0.0
 
 
+@pytest.mark.parametrize("kind", ["resnet18_gn", "resnet26_film"])
+def test_tokenizer_gradients_with_the_custom_group_norm_backward(params, goal, kind, monkeypatch):
+    """A whole tokenizer, vmapped over two cameras' stacked weights as the policy runs it at batch 1: the
+    hand-written GroupNorm backward (ReLU fused) gives autodiff's gradients to every weight."""
+    stacked = jax.tree_util.tree_map(lambda x: jnp.stack([x, x * 0.9]), params[kind])
+    images = jnp.stack([_images(seed=6, b=2, h=32, w=32), _images(seed=7, b=2, h=32, w=32)])
+    g = _goal_for(kind, goal)
+
+    def grads(impl):
+        monkeypatch.setattr(nn, "GROUP_NORM_GRADIENT", impl)
+
+        def loss(p):
+            tok = jax.vmap(lambda q, im: vision.tokenizer_apply(q, im, kind, goal_BG=g))(p, images)
+            return jnp.mean(jnp.square(tok))
+        return jax.jit(jax.grad(loss))(stacked)
+    want, got = grads("autodiff"), grads("custom_vjp")
+    for path, w in jax.tree_util.tree_leaves_with_path(want):
+        gv = got
+        for k in path:
+            gv = gv[k.key if hasattr(k, "key") else k.idx]
+        scale = float(jnp.abs(w).max()) + 1e-12
+        err = float(jnp.abs(gv - w).max()) / scale
+        assert err < 1e-3, f"{kind} {jax.tree_util.keystr(path)}: relative gradient error {err:.2e}"
+
+
 def test_vmap_over_stacked_params_matches_loop():
     keys = jax.random.split(jax.random.PRNGKey(7), 2)
     stack = [init_jit(k, "conv_stem", image_size=(H, W)) for k in keys]
@@ -368,10 +393,10 @@ def test_group_norm_gradient_and_dtype():
         nn.group_norm(p, x, groups=3)
 
 
-@pytest.mark.parametrize("offset", [0.0, 20.0])
-def test_group_norm_custom_vjp_matches_autodiff(offset, monkeypatch):
+@pytest.mark.parametrize("offset,fused_relu", [(0.0, False), (20.0, False), (0.0, True)])
+def test_group_norm_custom_vjp_matches_autodiff(offset, fused_relu, monkeypatch):
     """The hand-written backward gives autodiff's gradients for x, scale and bias (f32 and bf16 inputs, a
-    large mean too) and leaves the forward unchanged."""
+    large mean too, and with the ReLU fused in) and leaves the forward unchanged."""
     rng = np.random.default_rng(2)
     x = jnp.asarray(rng.normal(size=(3, 5, 4, 32)) * 0.5 + offset, jnp.float32)
     p = {"scale": jnp.asarray(rng.normal(size=32), jnp.float32), "bias": jnp.asarray(rng.normal(size=32),
@@ -380,7 +405,10 @@ def test_group_norm_custom_vjp_matches_autodiff(offset, monkeypatch):
 
     def run(impl, dtype):
         monkeypatch.setattr(nn, "GROUP_NORM_GRADIENT", impl)
-        f = lambda p, x: jnp.sum(jax.nn.relu(nn.group_norm(p, x, groups=8)).astype(jnp.float32) * w)
+        if fused_relu:
+            f = lambda p, x: jnp.sum(nn.group_norm(p, x, groups=8, relu=True).astype(jnp.float32) * w)
+        else:
+            f = lambda p, x: jnp.sum(jax.nn.relu(nn.group_norm(p, x, groups=8)).astype(jnp.float32) * w)
         return jax.jit(jax.value_and_grad(f, argnums=(0, 1)))(p, x.astype(dtype))
     for dtype, tol in ((jnp.float32, 2e-4), (jnp.bfloat16, 3e-2)):
         (v_want, (gp_want, gx_want)), (v_got, (gp_got, gx_got)) = run("autodiff", dtype), run("custom_vjp", dtype)
