@@ -88,7 +88,9 @@ class _Worker:
     def error(self, what: str) -> dict:
         self.kill()
         self.log.flush()
-        tail = Path(self.log.name).read_text()[-1200:]
+        # XLA's autotuner warns on every contended timing ("Delay kernel timed out"): not the cause, drop it
+        lines = [ln for ln in Path(self.log.name).read_text().splitlines() if "Delay kernel timed out" not in ln]
+        tail = "\n".join(lines)[-1200:]
         return {"case": self.case.name, "error": f"{what}: {tail}"}
 
     def kill(self):
@@ -111,10 +113,13 @@ def waves(cases: list[Case], max_parallel: int, mem_budget: float) -> list[list[
 
 def run(cases: list[Case], *, log_dir: Path, max_parallel: int = 6, mem_budget: float = 0.9,
         setup_timeout: float = 300, run_timeout: float = 120, deadline: float | None = None,
+        end: float | None = None, reserve_s: float = 20.0,
         on_result=None, hold: Path | None = None, hold_max_s: float = 600) -> list[dict]:
     """Run every case; returns their result dicts in order (errors as {"case", "error"}).
 
     deadline: a time.monotonic() value after which no new wave starts (its cases are reported as skipped).
+    end: a time.monotonic() value by which the timing should be over (the device call's own limit): a wave's
+    setup then waits at most until `end` minus `reserve_s` per case of the wave (and never past setup_timeout).
     on_result(result): called after each case, e.g. to rewrite the tables so a killed call keeps them.
     hold: while this file exists (at most hold_max_s), timing waits: other GPU work of the call is running.
     """
@@ -130,8 +135,11 @@ def run(cases: list[Case], *, log_dir: Path, max_parallel: int = 6, mem_budget: 
         print(f"wave: {[c.name for c in wave]}", flush=True)
         workers = [_Worker(c, log_dir) for c in wave]
         t0 = time.monotonic()
+        limit = setup_timeout
+        if end is not None:
+            limit = min(limit, end - t0 - reserve_s * len(wave))
         for w in workers:
-            w.ready.wait(timeout=max(1.0, setup_timeout - (time.monotonic() - t0)))
+            w.ready.wait(timeout=max(1.0, limit - (time.monotonic() - t0)))
         print(f"  compiled in {time.monotonic() - t0:.0f} s", flush=True)
         t_hold = time.monotonic()
         while hold is not None and hold.exists() and time.monotonic() - t_hold < hold_max_s:
@@ -143,7 +151,7 @@ def run(cases: list[Case], *, log_dir: Path, max_parallel: int = 6, mem_budget: 
         late = {}
         for w in workers:
             if w.compile_s is None:
-                late[id(w)] = w.error(f"not ready after {setup_timeout:.0f} s" if w.proc.poll() is None
+                late[id(w)] = w.error(f"not ready after {max(limit, 1.0):.0f} s" if w.proc.poll() is None
                                       else "exited during setup")
         for w in workers:
             r = late.get(id(w)) or w.go(run_timeout)

@@ -580,7 +580,8 @@ def write_tables(results, out: Path):
 
 
 def run_suite(groups, out: Path, *, reference=None, task="aloha_transfer_cube", rollout_steps=20, scale=FULL,
-              patterns=None, parallel=10, mem_budget=0.95, setup_timeout=240.0, budget_s=480.0, hold=None):
+              patterns=None, parallel=10, mem_budget=0.95, setup_timeout=240.0, budget_s=480.0, hold=None,
+              end_s=None):
     """Build the cases of `groups` (filtered by glob `patterns`), run them, keep the tables in `out`."""
     out.mkdir(parents=True, exist_ok=True)
     todo = cases(groups, reference, task, rollout_steps, scale)
@@ -591,8 +592,10 @@ def run_suite(groups, out: Path, *, reference=None, task="aloha_transfer_cube", 
     def keep(r):
         results.append(r)
         write_tables(results, out)
+    t0 = time.monotonic()
     harness.run(todo, log_dir=out / "logs", max_parallel=parallel, mem_budget=mem_budget,
-                setup_timeout=setup_timeout, hold=hold, deadline=time.monotonic() + budget_s, on_result=keep)
+                setup_timeout=setup_timeout, hold=hold, deadline=t0 + budget_s, on_result=keep,
+                end=None if end_s is None else t0 + end_s)
     return results
 
 
@@ -610,13 +613,16 @@ def add_harness_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--parallel", type=int, default=10, help="cases compiled at once")
     p.add_argument("--mem-budget", type=float, default=0.95, help="sum of the wave's device-memory fractions")
     p.add_argument("--setup-timeout", type=float, default=240)
+    p.add_argument("--end-s", type=float, default=None,
+                   help="timing should be over this many seconds after the start (the device call's limit): "
+                        "setup then waits as long as that allows, keeping 20 s per case for timing")
     p.add_argument("--hold-file", type=Path, default=None,
                    help="time nothing while this file exists (other GPU work of the same call is running)")
 
 
 def harness_kwargs(a) -> dict:
     return dict(parallel=a.parallel, mem_budget=a.mem_budget, setup_timeout=a.setup_timeout, budget_s=a.budget_s,
-                hold=a.hold_file)
+                hold=a.hold_file, end_s=a.end_s)
 
 
 def main():

@@ -1,0 +1,57 @@
+"""benchmarks/harness.py with fake workers (no JAX): waves, timing in series, the setup limits."""
+
+import sys
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "benchmarks"))
+import harness  # noqa: E402
+
+# A worker whose setup sleeps spec["setup_s"], then whose timed region reports when it ran.
+_WORKER = f"""
+import sys, time
+sys.path.insert(0, {str(ROOT / "benchmarks")!r})
+import harness
+
+def setup(spec):
+    time.sleep(spec["setup_s"])
+    def timed():
+        t0 = time.time()
+        time.sleep(0.2)
+        return {{"start": t0, "stop": time.time()}}
+    return timed
+
+harness.serve(setup)
+"""
+
+
+def _cases(tmp_path, setups):
+    script = tmp_path / "worker.py"
+    script.write_text(_WORKER)
+    return [harness.Case(f"c{i}", str(script), {"setup_s": s}, mem=0.1) for i, s in enumerate(setups)]
+
+
+def test_cases_compile_together_and_run_one_at_a_time(tmp_path):
+    t0 = time.monotonic()
+    res = harness.run(_cases(tmp_path, [1.0, 1.0, 1.0]), log_dir=tmp_path / "logs", max_parallel=3)
+    assert [r["case"] for r in res] == ["c0", "c1", "c2"] and all("error" not in r for r in res)
+    assert time.monotonic() - t0 < 3 * 1.0 + 3 * 0.2 + 2.5      # the three setups overlapped
+    for a, b in zip(res, res[1:]):
+        assert a["stop"] <= b["start"]                          # no timed region overlaps another
+
+
+def test_end_of_call_cuts_the_setup_wait_and_keeps_time_for_timing(tmp_path):
+    t0 = time.monotonic()
+    res = harness.run(_cases(tmp_path, [0.2, 30.0]), log_dir=tmp_path / "logs", max_parallel=2,
+                      setup_timeout=60, end=t0 + 6.0, reserve_s=1.0)
+    took = time.monotonic() - t0
+    assert "error" not in res[0]
+    assert res[1]["error"].startswith("not ready after 4 s")   # 6 s to the end, minus 1 s per case
+    assert took < 8.0
+
+
+def test_waves_respect_parallel_and_memory():
+    cases = [harness.Case(f"c{i}", "x.py", {}, mem=m) for i, m in enumerate([0.5, 0.4, 0.3, 0.1, 0.1])]
+    assert [[c.name for c in w] for w in harness.waves(cases, 3, 0.9)] == [["c0", "c1"], ["c2", "c3", "c4"]]
+    assert [len(w) for w in harness.waves(cases, 2, 10.0)] == [2, 2, 1]
