@@ -455,7 +455,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
             first += [C("train_ref_bf16_compile", me, dict(kind="train_ref", mode="bf16_compile", batch=sc["batch"],
                                                            reference=ref), mem=0.2),
                       C("train_ref_bf16", me, dict(kind="train_ref", mode="bf16", batch=sc["batch"], reference=ref),
-                        mem=0.2)]
+                        mem=0.2),
+                      C("train_ref_f32", me, dict(kind="train_ref", mode="f32", batch=sc["batch"], reference=ref),
+                        mem=0.3)]
         first += [C("train_ours_small", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["small_batch"],
                                                  image=sc["small_image"]), mem=0.1),
                   C("train_ours_paper_bf16", me, dict(kind="train_ours", preset=sc["paper"], dtype="bf16",
