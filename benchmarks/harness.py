@@ -151,6 +151,11 @@ def run(cases: list[Case], *, log_dir: Path, max_parallel: int = 6, mem_budget: 
         late = {}
         for w in workers:
             if w.compile_s is None:
+                if w.ready.is_set():  # its output closed: it is exiting (a traceback), not still compiling
+                    try:
+                        w.proc.wait(timeout=5)
+                    except subprocess.TimeoutExpired:
+                        pass
                 late[id(w)] = w.error(f"not ready after {max(limit, 1.0):.0f} s" if w.proc.poll() is None
                                       else "exited during setup")
         for w in workers:

@@ -16,6 +16,8 @@ import harness
 
 def setup(spec):
     time.sleep(spec["setup_s"])
+    if spec.get("fail"):
+        raise RuntimeError("setup failed on purpose")
     def timed():
         t0 = time.time()
         time.sleep(0.2)
@@ -49,6 +51,14 @@ def test_end_of_call_cuts_the_setup_wait_and_keeps_time_for_timing(tmp_path):
     assert "error" not in res[0]
     assert res[1]["error"].startswith("not ready after 4 s")   # 6 s to the end, minus 1 s per case
     assert took < 8.0
+
+
+def test_a_worker_that_fails_in_setup_is_reported_as_such(tmp_path):
+    cases = _cases(tmp_path, [0.1, 0.1])
+    cases[1].spec["fail"] = True
+    res = harness.run(cases, log_dir=tmp_path / "logs", max_parallel=2, setup_timeout=20)
+    assert "error" not in res[0]
+    assert res[1]["error"].startswith("exited during setup") and "setup failed on purpose" in res[1]["error"]
 
 
 def test_waves_respect_parallel_and_memory():
