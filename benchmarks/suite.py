@@ -581,14 +581,24 @@ def write_tables(results, out: Path):
     (out / "results.json").write_text(json.dumps(results, indent=1))
 
 
+def select(todo, patterns):
+    """The cases whose names match a glob of `patterns` (plus "peak", which every MFU needs); a pattern that
+    matches nothing is an error naming the cases there are, so a typo cannot drop a measurement silently."""
+    if not patterns:
+        return todo
+    names = [c.name for c in todo]
+    unmatched = [pat for pat in patterns if not fnmatch.filter(names, pat)]
+    if unmatched:
+        raise SystemExit(f"--cases {' '.join(unmatched)}: no such case in these groups; there are: {' '.join(names)}")
+    return [c for c in todo if c.name == "peak" or any(fnmatch.fnmatch(c.name, pat) for pat in patterns)]
+
+
 def run_suite(groups, out: Path, *, reference=None, task="aloha_transfer_cube", rollout_steps=20, scale=FULL,
               patterns=None, parallel=10, mem_budget=0.95, setup_timeout=240.0, budget_s=480.0, hold=None,
               end_s=None):
     """Build the cases of `groups` (filtered by glob `patterns`), run them, keep the tables in `out`."""
     out.mkdir(parents=True, exist_ok=True)
-    todo = cases(groups, reference, task, rollout_steps, scale)
-    if patterns:
-        todo = [c for c in todo if c.name == "peak" or any(fnmatch.fnmatch(c.name, pat) for pat in patterns)]
+    todo = select(cases(groups, reference, task, rollout_steps, scale), patterns)
     results = []
 
     def keep(r):

@@ -4,6 +4,8 @@ import sys
 import time
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "benchmarks"))
 import harness  # noqa: E402
@@ -65,3 +67,14 @@ def test_waves_respect_parallel_and_memory():
     cases = [harness.Case(f"c{i}", "x.py", {}, mem=m) for i, m in enumerate([0.5, 0.4, 0.3, 0.1, 0.1])]
     assert [[c.name for c in w] for w in harness.waves(cases, 3, 0.9)] == [["c0", "c1"], ["c2", "c3", "c4"]]
     assert [len(w) for w in harness.waves(cases, 2, 10.0)] == [2, 2, 1]
+
+
+def test_suite_case_selection_refuses_a_pattern_that_matches_nothing():
+    import suite
+    todo = suite.cases(["train", "latency", "profile", "rollout"], ".ref/dit-policy", "aloha_transfer_cube", 20)
+    names = [c.name for c in todo]
+    assert len(names) == len(set(names))                        # groups share cases by name, each kept once
+    picked = [c.name for c in suite.select(todo, ["roll_policy_*_q10", "train_ref_f32"])]
+    assert picked == ["peak", "train_ref_f32", "roll_policy_1_q10", "roll_policy_64_q10", "roll_policy_1024_q10"]
+    with pytest.raises(SystemExit, match="--cases roll_policy_1024: no such case"):
+        suite.select(todo, ["train_ours_bf16", "roll_policy_1024"])   # the old name, before q1/q10 split
