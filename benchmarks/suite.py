@@ -448,9 +448,22 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
     pre, img = sc["preset"], sc["image"]
     C = harness.Case
     first, second, extras = [C("peak", me, {"kind": "peak", "n": sc["peak_n"]}, mem=0.04)], [], []
+
+    def train_bf16(name, label="", **kw):  # dit_release, bf16, the full batch: the main row and its A/B variants
+        return C(name, me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"], image=img,
+                                **({"label": label} if label else {}), **kw), mem=0.18)
+
+    def lat(name, batch, dtype, variant, env=None, **kw):
+        return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
+                                variant=variant, **kw), mem=0.03 if batch == 1 else 0.06, env=env or {})
+    # Cases that both the train/latency groups and the profile group run, defined once.
+    train_main = train_bf16("train_ours_bf16", profile=5)
+    lat_b1 = {c.name: c for c in [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False),
+                                  lat("lat_b1_default", 1, "bf16", "plan (default)", profile=20),
+                                  lat("lat_b1_unroll", 1, "bf16", "plan + unroll", unroll=True),
+                                  lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True)]}
     if "train" in groups:
-        first += [C("train_ours_bf16", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
-                                                image=img, profile=5), mem=0.18)]
+        first += [train_main]
         if ref:
             first += [C("train_ref_bf16_compile", me, dict(kind="train_ref", mode="bf16_compile", batch=sc["batch"],
                                                            reference=ref), mem=0.2),
@@ -467,14 +480,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         extras += [C(f"train_part_{part}", me, dict(kind="train_part", part=part, preset=pre, batch=sc["batch"],
                                                     image=img), mem=0.15) for part in ("tokenizers", "noise_net")]
     if "latency" in groups:
-        def lat(name, batch, dtype, variant, **kw):
-            return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
-                                    variant=variant, **kw), mem=0.03 if batch == 1 else 0.06)
-        second += [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False),
-                   lat("lat_b1_default", 1, "bf16", "plan (default)", profile=20),
-                   lat("lat_b1_unroll", 1, "bf16", "plan + unroll", unroll=True),
-                   lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True),
-                   lat("lat_b1_cudnn", 1, "bf16", "plan + cuDNN attention", attention="cudnn"),
+        second += list(lat_b1.values())
+        second += [lat("lat_b1_cudnn", 1, "bf16", "plan + cuDNN attention", attention="cudnn"),
                    lat("lat_b1_vmapcams_cudnn", 1, "bf16", "plan + vmapped cameras + cuDNN attention",
                        vmap_cameras=True, attention="cudnn"),
                    lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan (default)")]
@@ -484,33 +491,18 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         extras += [lat("lat_b1_f32", 1, "f32", "plan (default)"),
                    lat("lat_bN_f32", sc["lat_batch"], "f32", "plan (default)")]
     if "profile" in groups:  # the profiles and A/B variants that explain the train and latency rows
-        first += [C("train_ours_bf16", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
-                                                image=img, profile=5), mem=0.18),
-                  C("train_bf16_gn_two_pass", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
-                                                       image=img, gn="two_pass", label=" (two-pass GroupNorm)"),
-                    mem=0.18),
-                  C("train_bf16_gn_custom_vjp", me, dict(kind="train_ours", preset=pre, dtype="bf16",
-                                                         batch=sc["batch"], image=img, gn="custom_vjp",
-                                                         label=" (GroupNorm hand-written backward)"), mem=0.18),
-                  C("train_bf16_direct_stem", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"],
-                                                       image=img, stem="direct", label=" (direct 7x7 stem conv)"),
-                    mem=0.18),
-                  C("train_bf16_reduce_window_pool", me, dict(kind="train_ours", preset=pre, dtype="bf16",
-                                                              batch=sc["batch"], image=img, pool="reduce_window",
-                                                              label=" (reduce_window max pool)"), mem=0.18)]
-
-        def lat1(name, variant, env=None, **kw):
-            return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=1, dtype="bf16",
-                                    variant=variant, **kw), mem=0.03, env=env or {})
+        first += [train_main,
+                  train_bf16("train_bf16_gn_two_pass", " (two-pass GroupNorm)", gn="two_pass"),
+                  train_bf16("train_bf16_gn_custom_vjp", " (GroupNorm hand-written backward)", gn="custom_vjp"),
+                  train_bf16("train_bf16_direct_stem", " (direct 7x7 stem conv)", stem="direct"),
+                  train_bf16("train_bf16_reduce_window_pool", " (reduce_window max pool)", pool="reduce_window")]
         graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
                                "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
-        first += [lat1("lat_b1_default", "plan (default)", profile=20),
-                  lat1("lat_b1_plain", "plain loop", plan=False),
-                  lat1("lat_b1_unroll", "plan + unroll", unroll=True),
-                  lat1("lat_b1_vmapcams", "plan + vmapped cameras", vmap_cameras=True),
-                  lat1("lat_b1_graphs", "plan, command buffers incl. WHILE", env=graphs),
-                  lat1("lat_b1_unroll_vmap_graphs", "plan + unroll + vmapped cameras, command buffers incl. WHILE",
-                       env=graphs, unroll=True, vmap_cameras=True)]
+        first += [lat_b1["lat_b1_default"], lat_b1["lat_b1_plain"], lat_b1["lat_b1_unroll"], lat_b1["lat_b1_vmapcams"],
+                  lat("lat_b1_graphs", 1, "bf16", "plan, command buffers incl. WHILE", env=graphs),
+                  lat("lat_b1_unroll_vmap_graphs", 1, "bf16",
+                      "plan + unroll + vmapped cameras, command buffers incl. WHILE",
+                      env=graphs, unroll=True, vmap_cameras=True)]
     if "rollout" in groups:
         def mode(label, worlds, **kw):
             return dict(label=label, task=task, worlds=worlds, steps=roll_steps, image=img, preset=pre, **kw)
@@ -525,7 +517,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                     mode(f"physics+render+policy q={q}", n, mode="policy", q=q)]), mem=0.3 if n >= 1024 else 0.05))
         second.append(C("roll_sequential", me, dict(kind="sequential", task=task, steps=roll_steps, image=img,
                                                      preset=pre), mem=0.04))
-    # The train/latency groups and the profile group share cases (same name, same spec): keep each once.
+    # The train/latency groups and the profile group share cases (train_main, lat_b1): keep each once.
     unique = {}
     for c in first + second + extras:
         unique.setdefault(c.name, c)
