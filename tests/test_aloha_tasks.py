@@ -11,8 +11,8 @@ import mujoco
 import numpy as np
 import pytest
 
-from envs import aloha, experts
-from envs.experts_aloha_extra import make_pen_uncap_expert, make_pick_place_expert, make_sushi_cut_expert
+from envs import aloha
+from tests.isolated import expert_rollout
 from envs.tasks import pen_uncap, pick_place, sushi_cut
 from envs.tasks.pen_uncap import PenUncap
 from envs.tasks.pick_place import PickPlace
@@ -29,8 +29,7 @@ MJX_VS_C_ATOL = 1e-4        # float32 MJX vs float64 C over 50 control steps (as
 EXPERT_SEEDS = os.environ.get("DITJAX_EXPERT_SEEDS")
 CI_SEEDS = {"aloha_sushi_cut": 20}
 MIN_SUCCESS = 0.9
-TASKS = {"aloha_pick_place": (PickPlace, make_pick_place_expert), "aloha_pen_uncap": (PenUncap, make_pen_uncap_expert),
-         "aloha_sushi_cut": (SushiCut, make_sushi_cut_expert)}
+TASKS = {"aloha_pick_place": PickPlace, "aloha_pen_uncap": PenUncap, "aloha_sushi_cut": SushiCut}
 _BUILT = {}
 
 
@@ -38,7 +37,7 @@ def _build(name):
     """Env + batched reset/step compiled once per task and shared by every test of this module."""
     if name in _BUILT:
         return _BUILT[name]
-    env = TASKS[name][0](cameras=())
+    env = TASKS[name](cameras=())
     reset = jax.jit(jax.vmap(env.reset))
     step = jax.jit(jax.vmap(env.step))
     state0 = reset(jax.random.split(jax.random.PRNGKey(0), BATCH))
@@ -289,13 +288,10 @@ def test_sushi_cuts_earn_partial_credit(sushi):
 
 @pytest.mark.parametrize("name", tuple(TASKS))
 def test_expert_success(name):
-    make = TASKS[name][1]
     env = _build(name)["env"]
     n_seeds = int(EXPERT_SEEDS) if EXPERT_SEEDS else CI_SEEDS.get(name, 50)
-    keys = jax.random.split(jax.random.PRNGKey(2024), n_seeds)
     t0 = time.time()
-    traj, success = experts.run_episodes(env, keys, expert=make(env))
-    success = np.asarray(success)
+    traj, success = expert_rollout(name, n_seeds, seed=2024)  # in a child watched for the XLA:CPU hang
     rate = float(np.mean(success == 1))          # full successes (sushi cut scores partial credit)
     print(f"{env.name}: scripted expert success {rate:.3f} over {n_seeds} seeds in {time.time() - t0:.0f} s "
           f"(failed seeds: {np.nonzero(success < 1)[0].tolist()})")

@@ -1,11 +1,11 @@
 """Scripted experts: each solves its task on >= 95% of 200 random seeds, in one batched rollout."""
 
-import jax
 import numpy as np
 import pytest
 
 import envs
-from envs import aloha, experts
+from envs import aloha
+from tests.isolated import expert_rollout
 
 ALOHA_TASKS = ("aloha_transfer_cube", "aloha_insertion")
 SEEDS = 200
@@ -15,9 +15,8 @@ MIN_SUCCESS = 0.95
 @pytest.fixture(scope="module", params=ALOHA_TASKS)
 def rollout(request):
     env = envs.make(request.param, cameras=())
-    keys = jax.random.split(jax.random.PRNGKey(2024), SEEDS)
-    traj, success = experts.run_episodes(env, keys)
-    return env, jax.device_get(traj), np.asarray(success)
+    traj, success = expert_rollout(request.param, SEEDS, seed=2024)  # in a child watched for the XLA:CPU hang
+    return env, traj, success
 
 
 def test_expert_success_rate(rollout):

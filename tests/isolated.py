@@ -1,0 +1,91 @@
+"""Scripted-expert rollouts for the tests, run in a child process that is watched for the XLA:CPU hang.
+
+jaxlib 0.10.2's XLA:CPU now and then deadlocks in long batched MJX rollouts: every thread asleep, the caller
+waiting forever (seen in the 200-seed transfer-cube rollout and in sushi cut at 50 worlds, about one full test
+run in four). `--xla_cpu_multi_thread_eigen=false` made it rarer but not impossible. So the tests run these
+rollouts in a child process; a child whose CPU time stops advancing is a hung one, and is killed and run again.
+The rollout is deterministic, so a second attempt gives the same numbers; the persistent compilation cache
+means it does not compile again.
+
+    python -m tests.isolated TASK N_SEEDS SEED OUT.npz     (the child; writes traj arrays + "success")
+"""
+
+import os
+import subprocess
+import sys
+import tempfile
+import time
+import warnings
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+IDLE_S = 90.0        # a child that used < 1 s of CPU in this long is hung (compiling or stepping keeps it busy)
+WALL_S = 1800.0      # and none may take longer than this in all
+
+
+def _cpu_seconds(pid: int) -> float | None:
+    """User + system CPU time of a process and its threads (Linux /proc), or None where unreadable."""
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def _run_watched(cmd: list[str], idle_s: float, wall_s: float) -> str:
+    """Runs `cmd`; returns "ok", "hung" (CPU idle for idle_s) or "slow" (past wall_s). Raises if it failed."""
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=os.environ.copy())
+    start = last_busy = time.monotonic()
+    last_cpu = 0.0
+    while proc.poll() is None:
+        time.sleep(2.0)
+        now, cpu = time.monotonic(), _cpu_seconds(proc.pid)
+        if cpu is not None and cpu - last_cpu >= 1.0:
+            last_cpu, last_busy = cpu, now
+        verdict = "hung" if now - last_busy > idle_s else "slow" if now - start > wall_s else None
+        if verdict:
+            proc.kill()
+            proc.wait()
+            return verdict
+    if proc.returncode != 0:
+        raise RuntimeError(f"{' '.join(cmd[2:])} exited with status {proc.returncode}")
+    return "ok"
+
+
+def expert_rollout(task: str, n_seeds: int, seed: int = 2024, *, attempts: int = 3, idle_s: float = IDLE_S,
+                   wall_s: float = WALL_S) -> tuple[dict, np.ndarray]:
+    """(traj, success) of `envs.experts.run_episodes` on `split(PRNGKey(seed), n_seeds)` with the task's
+    default expert, as numpy arrays, computed in a watched child process."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "traj.npz"
+        cmd = [sys.executable, "-m", "tests.isolated", task, str(n_seeds), str(seed), str(out)]
+        for attempt in range(1, attempts + 1):
+            verdict = _run_watched(cmd, idle_s, wall_s)
+            if verdict == "ok":
+                break
+            warnings.warn(f"{task} expert rollout, attempt {attempt}: child {verdict}, killed")
+        else:
+            raise RuntimeError(f"{task} expert rollout did not finish in {attempts} attempts")
+        with np.load(out, allow_pickle=False) as z:
+            traj = {k: z[k] for k in z.files}
+    return traj, traj.pop("success")
+
+
+def _child(task: str, n_seeds: int, seed: int, out: str) -> None:
+    import tests.conftest  # noqa: F401  (the same XLA flags and compilation cache as the test process)
+    import jax
+    import envs
+    from envs import experts
+    env = envs.make(task, cameras=())
+    traj, success = experts.run_episodes(env, jax.random.split(jax.random.PRNGKey(seed), n_seeds))
+    arrays = {k: np.asarray(v) for k, v in jax.device_get(traj).items() if k != "images"}
+    tmp = out + ".part"
+    with open(tmp, "wb") as f:
+        np.savez(f, success=np.asarray(success), **arrays)
+    os.replace(tmp, out)
+
+
+if __name__ == "__main__":
+    _child(sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), sys.argv[4])

@@ -1,0 +1,26 @@
+"""The watched child process behind the expert-rollout tests: a sleeping child is killed as hung, a busy one
+is left to finish, a failing one is an error."""
+
+import sys
+
+import pytest
+
+from tests.isolated import _run_watched
+
+PY = [sys.executable, "-c"]
+
+
+def test_idle_child_is_killed_as_hung():
+    assert _run_watched(PY + ["import time; time.sleep(600)"], idle_s=4.0, wall_s=300.0) == "hung"
+
+
+def test_busy_child_runs_past_the_idle_limit():
+    busy = "import time\nt = time.time()\nwhile time.time() - t < 7: pass"
+    assert _run_watched(PY + [busy], idle_s=4.0, wall_s=300.0) == "ok"
+
+
+def test_wall_limit_and_failure():
+    spin = "while True: pass"
+    assert _run_watched(PY + [spin], idle_s=300.0, wall_s=3.0) == "slow"
+    with pytest.raises(RuntimeError, match="status 3"):
+        _run_watched(PY + ["raise SystemExit(3)"], idle_s=60.0, wall_s=60.0)
