@@ -16,7 +16,9 @@ cases share the card without sharing timed regions. Cases:
            the dit_release bf16 train step and of batch-1 sampling, with A/B rows in the same wave: two-pass
            GroupNorm, the sampling variants, and XLA command buffers that also capture loops (XLA_FLAGS).
   rollout  env steps/s: physics, + render (3 cameras), + policy queried every step and every 10 steps, for 1, 64,
-           1024 (and 4096 without the policy) worlds, and a sequential MuJoCo C loop with the policy at batch 1.
+           1024 and 4096 worlds (the policy at 4096 only every 10 steps); a sequential MuJoCo C loop with the
+           policy at batch 1, queried every step and every 10 steps; the policy query alone at 1024 worlds,
+           profiled.
 """
 
 from __future__ import annotations
@@ -372,8 +374,10 @@ def setup_rollout(spec):
             dt = time.perf_counter() - t0
             sps = s["worlds"] * s["steps"] / dt
             row = {"mode": s["label"], "worlds": s["worlds"], "steps_s": sps, "ms_per_step": dt / s["steps"] * 1e3}
-            if "q" in s and flops:
-                row["policy_tflops"] = sps / s["q"] * flops / 1e12
+            if "q" in s:
+                row["q"] = s["q"]
+                if flops:
+                    row["policy_tflops"] = sps / s["q"] * flops / 1e12
             rows.append(row)
         return {"rows": rows, "query_gflop": flops / 1e9 if flops else None}
     return timed
@@ -406,12 +410,16 @@ def setup_sequential(spec):
     d = mujoco.MjData(m)
     mjx.get_data_into(d, m, jax.jit(env.reset)(jax.random.PRNGKey(0)).data)
 
+    q = spec.get("q", 1)
+    held = {}
+
     def one_step(t):
-        rgb = render({f: getattr(d, f) for f in fields})  # the C data's poses, rendered on the device
-        obs = {"images": {c: rgb[i][None] for i, c in enumerate(ROLLOUT_CAMS)},
-               "proprio": proprio(jnp.asarray(d.qpos))[None]}
-        chunk = np.asarray(sample(params, obs, jax.random.PRNGKey(t)))
-        d.ctrl[:] = np.asarray(ctrl(jnp.asarray(chunk[0, 0])))
+        if t % q == 0:  # render and query only when the policy looks; chunked execution in between
+            rgb = render({f: getattr(d, f) for f in fields})  # the C data's poses, rendered on the device
+            obs = {"images": {c: rgb[i][None] for i, c in enumerate(ROLLOUT_CAMS)},
+                   "proprio": proprio(jnp.asarray(d.qpos))[None]}
+            held["chunk"] = np.asarray(sample(params, obs, jax.random.PRNGKey(t)))
+        d.ctrl[:] = np.asarray(ctrl(jnp.asarray(held["chunk"][0, t % q])))
         for _ in range(env.n_substeps):
             mujoco.mj_step(m, d)
 
@@ -423,7 +431,7 @@ def setup_sequential(spec):
         for t in range(steps):
             one_step(t)
         dt = time.perf_counter() - t0
-        return {"rows": [{"mode": "sequential C loop + policy q=1", "worlds": 1, "steps_s": steps / dt,
+        return {"rows": [{"mode": f"sequential C loop + policy q={q}", "q": q, "worlds": 1, "steps_s": steps / dt,
                           "ms_per_step": dt / steps * 1e3}]}
     return timed
 
@@ -453,9 +461,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         return C(name, me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"], image=img,
                                 **({"label": label} if label else {}), **kw), mem=0.18)
 
-    def lat(name, batch, dtype, variant, env=None, **kw):
+    def lat(name, batch, dtype, variant, env=None, mem=None, **kw):
         return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
-                                variant=variant, **kw), mem=0.03 if batch == 1 else 0.06, env=env or {})
+                                variant=variant, **kw), mem=mem or (0.03 if batch == 1 else 0.06), env=env or {})
     # Cases that both the train/latency groups and the profile group run, defined once.
     train_main = train_bf16("train_ours_bf16", profile=5)
     lat_b1 = {c.name: c for c in [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False),
@@ -511,12 +519,24 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
             mode("physics", n, mode="physics") for n in sc["physics_worlds"]]), mem=0.05))
         second.append(C("roll_physics_render", me, dict(kind="rollout", modes=[
             mode("physics+render (3 cams)", n, mode="render") for n in sc["worlds"]]), mem=0.1))
+        big = max(sc["physics_worlds"])  # its own worker: the frames of 4096 worlds x 3 cameras need 18.4 GiB
+        second.append(C(f"roll_render_{big}", me, dict(kind="rollout", modes=[
+            mode("physics+render (3 cams)", big, mode="render")]), mem=0.35))
         for n in sc["worlds"]:  # one program per worker: each compiles the whole policy + physics + renderer
             for q in (1, 10):
                 second.append(C(f"roll_policy_{n}_q{q}", me, dict(kind="rollout", modes=[
                     mode(f"physics+render+policy q={q}", n, mode="policy", q=q)]), mem=0.3 if n >= 1024 else 0.05))
-        second.append(C("roll_sequential", me, dict(kind="sequential", task=task, steps=roll_steps, image=img,
-                                                     preset=pre), mem=0.04))
+        # 4096 worlds with the policy, alone on the card: a query's ResNet activations are tens of GB
+        big = max(sc["physics_worlds"])
+        second.append(C(f"roll_policy_{big}_q10", me, dict(kind="rollout", modes=[
+            mode("physics+render+policy q=10", big, mode="policy", q=10)]), mem=0.9))
+        # the policy query alone at the rollout's batch, with a kernel profile: what the q = 1 rows spend on it
+        big = max(sc["worlds"])
+        second.append(lat(f"roll_query_{big}", big, "bf16", f"plan (default), one rollout query of {big} worlds",
+                          mem=0.3, iters=10, profile=3))
+        for q in (1, 10):  # the same query rates as the batched rows, so each has a same-rate baseline
+            second.append(C("roll_sequential" + ("" if q == 1 else f"_q{q}"), me, dict(
+                kind="sequential", task=task, steps=max(roll_steps, 2 * q), image=img, preset=pre, q=q), mem=0.04))
     # The train/latency groups and the profile group share cases (train_main, lat_b1): keep each once.
     unique = {}
     for c in first + second + extras:
@@ -551,12 +571,13 @@ def write_tables(results, out: Path):
         ("p99_ms", "p99 ms"), ("gflop", "GFLOP/call"), ("x_ref_best", "x ref best")]) + "\n")
     roll = [dict(x) for r in results for x in r.get("rows", []) if "steps_s" in x]
     qflop = next((r["query_gflop"] for r in results if r.get("query_gflop")), None)
-    seq = [x["steps_s"] for x in roll if x["mode"].startswith("sequential")]
+    # each policy row against the sequential loop at its own query rate; physics rows against q = 1
+    seq = {x.get("q", 1): x["steps_s"] for x in roll if x["mode"].startswith("sequential")}
     for x in roll:
         if "policy_tflops" in x:
             x["frac_peak"] = x["policy_tflops"] / peak
-        if seq:
-            x["x_sequential"] = x["steps_s"] / seq[0]
+        if x.get("q", 1) in seq:
+            x["x_sequential"] = x["steps_s"] / seq[x.get("q", 1)]
     note = (f"policy: {qflop:.1f} GFLOP per query per world (matmul + conv FLOPs counted on the jaxpr)\n\n"
             if qflop else "")
     (out / "rollout.md").write_text(note + markdown_table(roll, [

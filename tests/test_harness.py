@@ -75,6 +75,24 @@ def test_suite_case_selection_refuses_a_pattern_that_matches_nothing():
     names = [c.name for c in todo]
     assert len(names) == len(set(names))                        # groups share cases by name, each kept once
     picked = [c.name for c in suite.select(todo, ["roll_policy_*_q10", "train_ref_f32"])]
-    assert picked == ["peak", "train_ref_f32", "roll_policy_1_q10", "roll_policy_64_q10", "roll_policy_1024_q10"]
+    assert picked == ["peak", "train_ref_f32", "roll_policy_1_q10", "roll_policy_64_q10", "roll_policy_1024_q10",
+                      "roll_policy_4096_q10"]
     with pytest.raises(SystemExit, match="--cases roll_policy_1024: no such case"):
         suite.select(todo, ["train_ours_bf16", "roll_policy_1024"])   # the old name, before q1/q10 split
+
+
+def test_rollout_table_compares_each_row_with_the_sequential_loop_at_its_query_rate(tmp_path):
+    import suite
+    rows = [{"mode": "physics", "worlds": 64, "steps_s": 600.0, "ms_per_step": 1.0},
+            {"mode": "physics+render+policy q=1", "q": 1, "worlds": 64, "steps_s": 300.0, "ms_per_step": 1.0,
+             "policy_tflops": 62.4},
+            {"mode": "physics+render+policy q=10", "q": 10, "worlds": 64, "steps_s": 900.0, "ms_per_step": 1.0},
+            {"mode": "sequential C loop + policy q=1", "q": 1, "worlds": 1, "steps_s": 30.0, "ms_per_step": 33.0},
+            {"mode": "sequential C loop + policy q=10", "q": 10, "worlds": 1, "steps_s": 90.0, "ms_per_step": 11.0}]
+    suite.write_tables([{"bf16_tflops": 624.0}, {"rows": rows, "query_gflop": 56.2}], tmp_path)
+    table = (tmp_path / "rollout.md").read_text()
+    lines = {ln.split("|")[1].strip(): ln for ln in table.splitlines() if ln.startswith("| ")}
+    ratio = {k: float(v.strip().rstrip("|").split("|")[-1]) for k, v in lines.items() if k not in ("mode", "---")}
+    assert ratio == {"physics": 20.0, "physics+render+policy q=1": 10.0, "physics+render+policy q=10": 10.0,
+                     "sequential C loop + policy q=1": 1.0, "sequential C loop + policy q=10": 1.0}
+    assert "| 0.1 |" in lines["physics+render+policy q=1"]          # 62.4 of the 624 TFLOP/s measured in the call
