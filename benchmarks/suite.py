@@ -519,21 +519,22 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
             mode("physics", n, mode="physics") for n in sc["physics_worlds"]]), mem=0.05))
         second.append(C("roll_physics_render", me, dict(kind="rollout", modes=[
             mode("physics+render (3 cams)", n, mode="render") for n in sc["worlds"]]), mem=0.1))
-        big = max(sc["physics_worlds"])  # its own worker: the frames of 4096 worlds x 3 cameras need 18.4 GiB
-        second.append(C(f"roll_render_{big}", me, dict(kind="rollout", modes=[
-            mode("physics+render (3 cams)", big, mode="render")]), mem=0.35))
+        big = max(sc["physics_worlds"])  # beyond the policy's world counts: 4096 worlds
+        if big not in sc["worlds"]:  # its own worker: the frames of 4096 worlds x 3 cameras need 18.4 GiB
+            second.append(C(f"roll_render_{big}", me, dict(kind="rollout", modes=[
+                mode("physics+render (3 cams)", big, mode="render")]), mem=0.35))
         for n in sc["worlds"]:  # one program per worker: each compiles the whole policy + physics + renderer
             for q in (1, 10):
                 second.append(C(f"roll_policy_{n}_q{q}", me, dict(kind="rollout", modes=[
                     mode(f"physics+render+policy q={q}", n, mode="policy", q=q)]), mem=0.3 if n >= 1024 else 0.05))
         # 4096 worlds with the policy, alone on the card: a query's ResNet activations are tens of GB
-        big = max(sc["physics_worlds"])
-        second.append(C(f"roll_policy_{big}_q10", me, dict(kind="rollout", modes=[
-            mode("physics+render+policy q=10", big, mode="policy", q=10)]), mem=0.9))
+        if big not in sc["worlds"]:
+            second.append(C(f"roll_policy_{big}_q10", me, dict(kind="rollout", modes=[
+                mode("physics+render+policy q=10", big, mode="policy", q=10)]), mem=0.9))
         # the policy query alone at the rollout's batch, with a kernel profile: what the q = 1 rows spend on it
-        big = max(sc["worlds"])
-        second.append(lat(f"roll_query_{big}", big, "bf16", f"plan (default), one rollout query of {big} worlds",
-                          mem=0.3, iters=10, profile=3))
+        n_query = max(sc["worlds"])
+        second.append(lat(f"roll_query_{n_query}", n_query, "bf16",
+                          f"plan (default), one rollout query of {n_query} worlds", mem=0.3, iters=10, profile=3))
         for q in (1, 10):  # the same query rates as the batched rows, so each has a same-rate baseline
             second.append(C("roll_sequential" + ("" if q == 1 else f"_q{q}"), me, dict(
                 kind="sequential", task=task, steps=max(roll_steps, 2 * q), image=img, preset=pre, q=q), mem=0.04))
