@@ -42,7 +42,8 @@ def parse_args(argv=None):
 
 def main(argv=None):
     args = parse_args(argv)
-    from ditjax import compile_cache
+    from ditjax import compile_cache, xla_cpu
+    xla_cpu.disable_eigen_threads()  # before any backend starts: the XLA:CPU hang workaround
     compile_cache.enable(args.compile_cache)
     import jax
     import numpy as np

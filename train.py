@@ -102,7 +102,8 @@ def ensure_default_data(path: Path) -> Path:
 
 def main(argv=None):
     args = parse_args(argv)
-    from ditjax import compile_cache
+    from ditjax import compile_cache, xla_cpu
+    xla_cpu.disable_eigen_threads()  # before any backend starts: the XLA:CPU hang workaround
     compile_cache.enable(args.compile_cache)
     from ditjax.train import TrainConfig, maybe_initialize_distributed
     maybe_initialize_distributed()

@@ -3,11 +3,12 @@
 import os
 import tempfile
 
-# XLA:CPU of jaxlib 0.10.2 deadlocked (every thread idle, load 0) in batched MJX expert rollouts: aloha_sushi_cut
-# at 50 worlds, and once aloha_transfer_cube's 200-seed rollout in 50-world chunks on an idle 2-core machine.
-# Without Eigen's intra-op thread pool it has not happened. Set before jax starts its CPU backend.
-if "xla_cpu_multi_thread_eigen" not in os.environ.get("XLA_FLAGS", ""):
-    os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + " --xla_cpu_multi_thread_eigen=false").strip()
+# XLA:CPU of jaxlib 0.10.2 deadlocks now and then (every thread idle, load 0) in batched MJX expert rollouts.
+# Without Eigen's intra-op thread pool it is rarer; the long rollouts also run in watched child processes
+# (tests/isolated.py). Set before jax starts its CPU backend.
+from ditjax.xla_cpu import disable_eigen_threads
+
+disable_eigen_threads()
 
 import jax  # noqa: E402
 
