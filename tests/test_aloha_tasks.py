@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 
 from envs import aloha
-from tests.isolated import expert_rollout
 from envs.tasks import pen_uncap, pick_place, sushi_cut
 from envs.tasks.pen_uncap import PenUncap
 from envs.tasks.pick_place import PickPlace
 from envs.tasks.sushi_cut import SushiCut
+from tests.isolated import expert_rollout
 
 BATCH = 4
 SETTLE_STEPS = 10
