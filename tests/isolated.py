@@ -11,6 +11,7 @@ means it does not compile again.
 """
 
 import os
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -34,8 +35,24 @@ def _cpu_seconds(pid: int) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def _run_watched(cmd: list[str], idle_s: float, wall_s: float) -> str:
-    """Runs `cmd`; returns "ok", "hung" (CPU idle for idle_s) or "slow" (past wall_s). Raises if it failed."""
+def _dump_stacks(pid: int) -> Path | None:
+    """Every thread's native stack of a hung process (gdb, where installed), written to a file for a bug report;
+    None where gdb is missing or cannot attach."""
+    if shutil.which("gdb") is None:
+        return None
+    out = Path(tempfile.gettempdir()) / f"ditjax_hang_{pid}.txt"
+    try:
+        res = subprocess.run(["gdb", "-p", str(pid), "-batch", "-ex", "thread apply all bt"], capture_output=True,
+                             text=True, timeout=120)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    out.write_text(res.stdout + res.stderr)
+    return out if "Thread" in res.stdout else None
+
+
+def _run_watched(cmd: list[str], idle_s: float, wall_s: float, stacks: list | None = None) -> str:
+    """Runs `cmd`; returns "ok", "hung" (CPU idle for idle_s) or "slow" (past wall_s). Raises if it failed.
+    A hung child's native stacks are dumped first (see _dump_stacks); their file is appended to `stacks`."""
     proc = subprocess.Popen(cmd, cwd=ROOT, env=os.environ.copy())
     start = last_busy = time.monotonic()
     last_cpu = 0.0
@@ -46,6 +63,8 @@ def _run_watched(cmd: list[str], idle_s: float, wall_s: float) -> str:
             last_cpu, last_busy = cpu, now
         verdict = "hung" if now - last_busy > idle_s else "slow" if now - start > wall_s else None
         if verdict:
+            if verdict == "hung" and stacks is not None:
+                stacks.append(_dump_stacks(proc.pid))
             proc.kill()
             proc.wait()
             return verdict
@@ -62,10 +81,12 @@ def expert_rollout(task: str, n_seeds: int, seed: int = 2024, *, attempts: int =
         out = Path(tmp) / "traj.npz"
         cmd = [sys.executable, "-m", "tests.isolated", task, str(n_seeds), str(seed), str(out)]
         for attempt in range(1, attempts + 1):
-            verdict = _run_watched(cmd, idle_s, wall_s)
+            stacks = []
+            verdict = _run_watched(cmd, idle_s, wall_s, stacks)
             if verdict == "ok":
                 break
-            warnings.warn(f"{task} expert rollout, attempt {attempt}: child {verdict}, killed")
+            where = f"; native stacks in {stacks[0]}" if stacks and stacks[0] else ""
+            warnings.warn(f"{task} expert rollout, attempt {attempt}: child {verdict}, killed{where}")
         else:
             raise RuntimeError(f"{task} expert rollout did not finish in {attempts} attempts")
         with np.load(out, allow_pickle=False) as z:

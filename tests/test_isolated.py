@@ -11,7 +11,11 @@ PY = [sys.executable, "-c"]
 
 
 def test_idle_child_is_killed_as_hung():
-    assert _run_watched(PY + ["import time; time.sleep(600)"], idle_s=4.0, wall_s=300.0) == "hung"
+    stacks = []
+    assert _run_watched(PY + ["import time; time.sleep(600)"], idle_s=4.0, wall_s=300.0, stacks=stacks) == "hung"
+    assert len(stacks) == 1           # one dump attempted; a file only where gdb is installed and may attach
+    if stacks[0] is not None:
+        assert "Thread" in stacks[0].read_text()
 
 
 def test_busy_child_runs_past_the_idle_limit():
