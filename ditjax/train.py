@@ -103,8 +103,7 @@ def make_train_step(policy, cfg: TrainConfig, key) -> Callable:
             return policy.loss(params, batch, k_loss, train=True)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        # the global L2 norm (optax.global_norm is deprecated; optax.tree.norm needs a newer optax than we pin)
-        grad_norm = jnp.sqrt(sum(jnp.sum(jnp.square(g.astype(jnp.float32))) for g in jax.tree_util.tree_leaves(grads)))
+        grad_norm = optax.tree_utils.tree_norm(grads)  # global L2 norm (optax.global_norm is deprecated)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
         updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
         params = optax.apply_updates(state.params, updates)
