@@ -535,6 +535,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         n_query = max(sc["worlds"])
         second.append(lat(f"roll_query_{n_query}", n_query, "bf16",
                           f"plan (default), one rollout query of {n_query} worlds", mem=0.3, iters=10, profile=3))
+        extras.append(lat(f"roll_query_{n_query}_cudnn", n_query, "bf16",
+                          f"plan + cuDNN attention, one rollout query of {n_query} worlds", mem=0.3, iters=10,
+                          attention="cudnn"))  # A/B of the row above; last, so it runs only if time is left
         for q in (1, 10):  # the same query rates as the batched rows, so each has a same-rate baseline
             second.append(C("roll_sequential" + ("" if q == 1 else f"_q{q}"), me, dict(
                 kind="sequential", task=task, steps=max(roll_steps, 2 * q), image=img, preset=pre, q=q), mem=0.04))
