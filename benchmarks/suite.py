@@ -73,6 +73,16 @@ def _apply_variant(spec):
             pads = ((0, 0), (padding, padding), (padding, padding), (0, 0)) if isinstance(padding, int) else padding
             return jax.lax.reduce_window(x, -jax.numpy.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), pads)
         vision._max_pool_3x3_s2 = pool
+    if spec.get("pool") == "nine_slice_autodiff":
+        import jax
+        from ditjax import vision
+
+        def pool(x, padding):  # the max of nine strided slices, differentiated by autodiff (before the custom VJP)
+            out = None
+            for win in vision._pool9_windows(x, (x.shape[1], x.shape[2], ((padding, padding),) * 2)):
+                out = win if out is None else jax.numpy.maximum(out, win)
+            return out
+        vision._max_pool_3x3_s2 = pool
 
 
 def _maybe_profile(spec, fn, result):
@@ -458,8 +468,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
     first, second, extras = [C("peak", me, {"kind": "peak", "n": sc["peak_n"]}, mem=0.04)], [], []
 
     def train_bf16(name, label="", **kw):  # dit_release, bf16, the full batch: the main row and its A/B variants
+        # (0.25 of an H100 is 19.9 GiB: a 0.18 cap, 14.3 GiB, ran out of memory there; the step's peak is 12.6 GiB)
         return C(name, me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"], image=img,
-                                **({"label": label} if label else {}), **kw), mem=0.18)
+                                **({"label": label} if label else {}), **kw), mem=0.25)
 
     def lat(name, batch, dtype, variant, env=None, mem=None, **kw):
         return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
@@ -503,7 +514,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_gn_two_pass", " (two-pass GroupNorm)", gn="two_pass"),
                   train_bf16("train_bf16_gn_custom_vjp", " (GroupNorm hand-written backward)", gn="custom_vjp"),
                   train_bf16("train_bf16_direct_stem", " (direct 7x7 stem conv)", stem="direct"),
-                  train_bf16("train_bf16_reduce_window_pool", " (reduce_window max pool)", pool="reduce_window")]
+                  train_bf16("train_bf16_reduce_window_pool", " (reduce_window max pool)", pool="reduce_window"),
+                  train_bf16("train_bf16_autodiff_pool", " (nine-slice max pool, autodiff backward)",
+                             pool="nine_slice_autodiff")]
         graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
                                "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
         first += [lat_b1["lat_b1_default"], lat_b1["lat_b1_plain"], lat_b1["lat_b1_unroll"], lat_b1["lat_b1_vmapcams"],

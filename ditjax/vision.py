@@ -17,6 +17,8 @@ and are cast where used; norm statistics stay float32 (see `ditjax.nn`).
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -113,26 +115,64 @@ def _preprocess(images_BHWC, dtype):
 def _max_pool_3x3_s2(x, padding):
     """3x3/2 max pool; padded cells are -inf (as torch.nn.MaxPool2d and flax's max_pool).
 
-    Written as the maximum of nine strided slices rather than `lax.reduce_window`: the forward is the same
-    value, and the backward becomes elementwise selects that XLA fuses, where reduce_window's gradient is a
-    select-and-scatter kernel (2.3 ms of a 68 ms dit_release training step on an H200). At ties the gradient
-    is split between the tied cells instead of going to one of them; after a ReLU the only common ties are
-    zeros, whose gradient the ReLU stops anyway.
+    The forward is the maximum of nine strided slices, which XLA fuses into one kernel. The backward is
+    hand-written (`_pool9`): the forward keeps, per output cell, which of the nine window cells won (int8), and
+    the backward routes each output gradient to that one cell, like `lax.reduce_window`'s select-and-scatter
+    (2.3 ms of a 68 ms dit_release training step on an H200) but as one elementwise fusion. Autodiff through the
+    nine `maximum`s instead kept eight intermediate maps and recomputed their selects for every input cell (4.7
+    ms of a 71.7 ms step on an H100, benchmarks/RESULTS.md). At ties the first window cell in row-major order
+    wins, as in torch.nn.MaxPool2d.
     """
     h, w = x.shape[1:3]
     if isinstance(padding, int):
-        pads = [(padding, padding)] * 2
+        pads = ((padding, padding), (padding, padding))
     else:
-        pads = jax.lax.padtype_to_pads((h, w), (3, 3), (2, 2), padding)
+        pads = tuple(tuple(p) for p in jax.lax.padtype_to_pads((h, w), (3, 3), (2, 2), padding))
+    return _pool9(x, (h, w, pads))
+
+
+def _pool9_windows(x, geom):
+    """The nine strided [N, Ho, Wo, C] views of the -inf padded input, in row-major window order."""
+    h, w, pads = geom
     xp = jnp.pad(x, ((0, 0), *pads, (0, 0)), constant_values=-jnp.inf)
     ho, wo = (xp.shape[1] - 3) // 2 + 1, (xp.shape[2] - 3) // 2 + 1
+    return [jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + 2 * ho - 1, j + 2 * wo - 1, xp.shape[3]), (1, 2, 2, 1))
+            for i in range(3) for j in range(3)]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _pool9(x, geom):
     out = None
-    for i in range(3):
-        for j in range(3):
-            win = jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + 2 * ho - 1, j + 2 * wo - 1, xp.shape[3]),
-                                (1, 2, 2, 1))
-            out = win if out is None else jnp.maximum(out, win)
+    for win in _pool9_windows(x, geom):
+        out = win if out is None else jnp.maximum(out, win)
     return out
+
+
+def _pool9_fwd(x, geom):
+    wins = _pool9_windows(x, geom)
+    out, arg = wins[0], jnp.zeros(wins[0].shape, jnp.int8)
+    for k, win in enumerate(wins[1:], 1):
+        better = win > out  # strict: the first maximum keeps the gradient
+        out, arg = jnp.where(better, win, out), jnp.where(better, jnp.int8(k), arg)
+    return out, arg
+
+
+def _pool9_bwd(geom, arg, g):
+    h, w, ((top, bottom), (left, right)) = geom
+    n, ho, wo, c = g.shape
+    hp, wp = h + top + bottom, w + left + right
+    zero = jnp.zeros((), jnp.float32)
+    dxp = None
+    for k in range(9):  # window cell (i, j) of output (r, s) is padded input cell (2r + i, 2s + j)
+        i, j = divmod(k, 3)
+        part = jnp.where(arg == k, g.astype(jnp.float32), zero)
+        part = jax.lax.pad(part, zero, ((0, 0, 0), (i, hp - i - 2 * ho + 1, 1), (j, wp - j - 2 * wo + 1, 1),
+                                        (0, 0, 0)))
+        dxp = part if dxp is None else dxp + part
+    return (dxp[:, top:top + h, left:left + w, :].astype(g.dtype),)
+
+
+_pool9.defvjp(_pool9_fwd, _pool9_bwd)
 
 
 # ----------------------------------------------------------------------------------------------- resnet18_gn

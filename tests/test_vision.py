@@ -430,6 +430,21 @@ def test_group_norm_custom_vjp_matches_autodiff(offset, fused_relu, monkeypatch)
         nn.group_norm(p, x, groups=8)
 
 
+def _pool_grad_reference(x, g, pads):
+    """The max pool's gradient by a direct loop: each output's gradient to the first maximal cell of its window
+    (row-major), the rule of torch.nn.MaxPool2d."""
+    (top, _), (left, _) = pads
+    n, h, w, c = x.shape
+    dx = np.zeros_like(x)
+    for b, r, s_, ch in np.ndindex(*g.shape):
+        cells = [(2 * r + i - top, 2 * s_ + j - left) for i in range(3) for j in range(3)]
+        cells = [(y, z) for y, z in cells if 0 <= y < h and 0 <= z < w]
+        best = max(x[b, y, z, ch] for y, z in cells)
+        y, z = next(cell for cell in cells if x[b, cell[0], cell[1], ch] == best)
+        dx[b, y, z, ch] += g[b, r, s_, ch]
+    return dx
+
+
 @pytest.mark.parametrize("padding", [1, "SAME"])  # resnet18_gn (torch padding 1) and resnet26_film (flax SAME)
 def test_max_pool_matches_reduce_window(padding):
     """The nine-slice max pool equals lax.reduce_window in value and gradient (random data: no ties)."""
@@ -442,9 +457,28 @@ def test_max_pool_matches_reduce_window(padding):
     assert got.shape == ref(x).shape == (2, 7, 6, 3)
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ref(x)))
     w = jax.random.normal(jax.random.PRNGKey(1), got.shape)
-    g_got = jax.grad(lambda x: jnp.sum(vision._max_pool_3x3_s2(x, padding) * w))(x)
+    g_got = jax.jit(jax.grad(lambda x: jnp.sum(vision._max_pool_3x3_s2(x, padding) * w)))(x)
     g_ref = jax.grad(lambda x: jnp.sum(ref(x) * w))(x)
     np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_ref), atol=1e-6)
+
+
+@pytest.mark.parametrize("padding", [1, "SAME"])
+def test_max_pool_gradient_at_ties_goes_to_the_first_cell(padding):
+    """With many ties (a ReLU's zeros, small integers), each output's gradient goes to exactly one cell, the
+    first maximal one of its window, as in torch.nn.MaxPool2d; the gradient's total is the output gradient's."""
+    rng = np.random.default_rng(0)
+    x = np.maximum(rng.integers(-2, 3, (2, 12, 9, 2)), 0).astype(np.float32)
+    pads = ((1, 1), (1, 1)) if padding == 1 else jax.lax.padtype_to_pads((12, 9), (3, 3), (2, 2), padding)
+    out = vision._max_pool_3x3_s2(jnp.asarray(x), padding)
+    g = rng.normal(size=out.shape).astype(np.float32)
+    dx = np.asarray(jax.grad(lambda x: jnp.sum(vision._max_pool_3x3_s2(x, padding) * g))(jnp.asarray(x)))
+    np.testing.assert_allclose(dx, _pool_grad_reference(x, g, pads), atol=1e-6)
+    np.testing.assert_allclose(dx.sum(), g.sum(), rtol=1e-5)
+    # bf16 activations (the training step's): the same routing, the gradient in the input's dtype
+    dx16 = jax.grad(lambda x: jnp.sum(vision._max_pool_3x3_s2(x, padding).astype(jnp.float32) * g))(
+        jnp.asarray(x, jnp.bfloat16))
+    assert dx16.dtype == jnp.bfloat16
+    np.testing.assert_allclose(np.asarray(dx16, np.float32), dx, atol=0.02 * np.abs(dx).max())
 
 
 def test_space_to_depth_stem_equals_the_direct_conv():
