@@ -215,6 +215,8 @@ def setup_train_ref(spec):
     import torch
     from common import build_reference_agent
     mode, batch = spec["mode"], spec["batch"]
+    if mode == "tf32":  # f32 with TF32 matmuls, as the reference's eval script sets and XLA does for f32 by default
+        torch.set_float32_matmul_precision("high")
     agent = build_reference_agent(spec["reference"]).cuda().train()
     opt = torch.optim.AdamW(agent.parameters(), lr=3e-4, betas=(0.95, 0.999), weight_decay=1e-6)
     g = torch.Generator(device="cpu").manual_seed(0)
@@ -226,7 +228,7 @@ def setup_train_ref(spec):
 
     def one():
         opt.zero_grad(set_to_none=True)
-        if mode == "f32":
+        if mode in ("f32", "tf32"):
             loss = fwd(imgs, obs, ac, mask)
         else:
             with torch.autocast("cuda", dtype=torch.bfloat16):
@@ -485,17 +487,19 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         first += [train_main]
         if ref:
             first += [C("train_ref_bf16_compile", me, dict(kind="train_ref", mode="bf16_compile", batch=sc["batch"],
-                                                           reference=ref), mem=0.2),
+                                                           reference=ref), mem=0.16),
                       C("train_ref_bf16", me, dict(kind="train_ref", mode="bf16", batch=sc["batch"], reference=ref),
-                        mem=0.2),
+                        mem=0.23),
                       C("train_ref_f32", me, dict(kind="train_ref", mode="f32", batch=sc["batch"], reference=ref),
-                        mem=0.3)]
+                        mem=0.26),
+                      C("train_ref_tf32", me, dict(kind="train_ref", mode="tf32", batch=sc["batch"], reference=ref),
+                        mem=0.26)]  # torch is not capped: these shares book its peaks (H100: 11.6, 17.7, 19.5 GiB)
         first += [C("train_ours_small", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["small_batch"],
                                                  image=sc["small_image"]), mem=0.1),
                   C("train_ours_paper_bf16", me, dict(kind="train_ours", preset=sc["paper"], dtype="bf16",
                                                       batch=sc["batch"], image=img), mem=0.2)]
         extras += [C("train_ours_f32", me, dict(kind="train_ours", preset=pre, dtype="f32", batch=sc["batch"],
-                                                image=img), mem=0.27)]
+                                                image=img), mem=0.35)]
         extras += [C(f"train_part_{part}", me, dict(kind="train_part", part=part, preset=pre, batch=sc["batch"],
                                                     image=img), mem=0.15) for part in ("tokenizers", "noise_net")]
     if "latency" in groups:
