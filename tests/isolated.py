@@ -7,6 +7,13 @@ rollouts in a child process; a child whose CPU time stops advancing is a hung on
 The rollout is deterministic, so a second attempt gives the same numbers; the persistent compilation cache
 means it does not compile again.
 
+The cause, from a hung CI child's native stacks (gdb, sixth session): both threads of XLA:CPU's two-thread
+pool sat in jaxlib's batched LAPACK Cholesky (`lapack_spotrf_ffi`, the MJX Newton solver's factorisation,
+batched over worlds), each inside `jax::ParallelBatchMap` waiting on a `BlockingCounter` for batch tasks it
+had queued on that same, now full, pool. So the child pins itself to one CPU before JAX starts, which gives
+the pool one worker (not yet proven hang-free: one pinned 200-seed insertion rollout finished, in 121 s
+against 105-151 s unpinned on these 2 cores). The watchdog stays.
+
     python -m tests.isolated TASK N_SEEDS SEED OUT.npz     (the child; writes traj arrays + "success")
 """
 
@@ -94,7 +101,14 @@ def expert_rollout(task: str, n_seeds: int, seed: int = 2024, *, attempts: int =
     return traj, traj.pop("success")
 
 
+def _pin_to_one_cpu() -> None:
+    """Before JAX starts: one schedulable CPU, so XLA:CPU sizes its thread pool to one (see the module text)."""
+    if hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+
+
 def _child(task: str, n_seeds: int, seed: int, out: str) -> None:
+    _pin_to_one_cpu()
     import tests.conftest  # noqa: F401  (the same XLA flags and compilation cache as the test process)
     import jax
     import envs

@@ -1,7 +1,10 @@
 """The watched child process behind the expert-rollout tests: a sleeping child is killed as hung, a busy one
 is left to finish, a failing one is an error."""
 
+import os
+import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -28,3 +31,12 @@ def test_wall_limit_and_failure():
     assert _run_watched(PY + [spin], idle_s=300.0, wall_s=3.0) == "slow"
     with pytest.raises(RuntimeError, match="status 3"):
         _run_watched(PY + ["raise SystemExit(3)"], idle_s=60.0, wall_s=60.0)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity"), reason="needs Linux CPU affinity")
+def test_rollout_child_pins_itself_to_one_cpu():
+    """The rollout child runs on one CPU, so XLA:CPU's pool has one worker (the Cholesky deadlock needs two)."""
+    code = ("import os; from tests.isolated import _pin_to_one_cpu; before = os.sched_getaffinity(0); "
+            "_pin_to_one_cpu(); after = os.sched_getaffinity(0); "
+            "assert len(after) == 1 and after <= before, (before, after)")
+    subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1], check=True)
