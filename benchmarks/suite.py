@@ -73,16 +73,9 @@ def _apply_variant(spec):
             pads = ((0, 0), (padding, padding), (padding, padding), (0, 0)) if isinstance(padding, int) else padding
             return jax.lax.reduce_window(x, -jax.numpy.inf, jax.lax.max, (1, 3, 3, 1), (1, 2, 2, 1), pads)
         vision._max_pool_3x3_s2 = pool
-    if spec.get("pool") == "nine_slice_autodiff":
-        import jax
+    if spec.get("pool") == "nine_slice_autodiff":  # the nine-slice maximum differentiated by autodiff (before the VJP)
         from ditjax import vision
-
-        def pool(x, padding):  # the max of nine strided slices, differentiated by autodiff (before the custom VJP)
-            out = None
-            for win in vision._pool9_windows(x, (x.shape[1], x.shape[2], ((padding, padding),) * 2)):
-                out = win if out is None else jax.numpy.maximum(out, win)
-            return out
-        vision._max_pool_3x3_s2 = pool
+        vision._max_pool_3x3_s2 = lambda x, padding: vision._pool9_max(x, ((padding, padding),) * 2)
 
 
 def _maybe_profile(spec, fn, result):

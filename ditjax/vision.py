@@ -131,25 +131,29 @@ def _max_pool_3x3_s2(x, padding):
     return _pool9(x, (h, w, pads))
 
 
-def _pool9_windows(x, geom):
+def _pool9_windows(x, pads):
     """The nine strided [N, Ho, Wo, C] views of the -inf padded input, in row-major window order."""
-    h, w, pads = geom
     xp = jnp.pad(x, ((0, 0), *pads, (0, 0)), constant_values=-jnp.inf)
     ho, wo = (xp.shape[1] - 3) // 2 + 1, (xp.shape[2] - 3) // 2 + 1
     return [jax.lax.slice(xp, (0, i, j, 0), (xp.shape[0], i + 2 * ho - 1, j + 2 * wo - 1, xp.shape[3]), (1, 2, 2, 1))
             for i in range(3) for j in range(3)]
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
-def _pool9(x, geom):
+def _pool9_max(x, pads):
+    """The pool's value: the maximum of the nine windows (differentiable by autodiff, as `_pool9` is not)."""
     out = None
-    for win in _pool9_windows(x, geom):
+    for win in _pool9_windows(x, pads):
         out = win if out is None else jnp.maximum(out, win)
     return out
 
 
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1,))
+def _pool9(x, geom):
+    return _pool9_max(x, geom[2])
+
+
 def _pool9_fwd(x, geom):
-    wins = _pool9_windows(x, geom)
+    wins = _pool9_windows(x, geom[2])
     out, arg = wins[0], jnp.zeros(wins[0].shape, jnp.int8)
     for k, win in enumerate(wins[1:], 1):
         better = win > out  # strict: the first maximum keeps the gradient
@@ -161,11 +165,11 @@ def _pool9_bwd(geom, arg, g):
     h, w, ((top, bottom), (left, right)) = geom
     n, ho, wo, c = g.shape
     hp, wp = h + top + bottom, w + left + right
-    zero = jnp.zeros((), jnp.float32)
+    zero, g32 = jnp.zeros((), jnp.float32), g.astype(jnp.float32)
     dxp = None
     for k in range(9):  # window cell (i, j) of output (r, s) is padded input cell (2r + i, 2s + j)
         i, j = divmod(k, 3)
-        part = jnp.where(arg == k, g.astype(jnp.float32), zero)
+        part = jnp.where(arg == k, g32, zero)
         part = jax.lax.pad(part, zero, ((0, 0, 0), (i, hp - i - 2 * ho + 1, 1), (j, wp - j - 2 * wo + 1, 1),
                                         (0, 0, 0)))
         dxp = part if dxp is None else dxp + part
