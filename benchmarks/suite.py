@@ -76,6 +76,9 @@ def _apply_variant(spec):
     if spec.get("pool") == "nine_slice_autodiff":  # the nine-slice maximum differentiated by autodiff (before the VJP)
         from ditjax import vision
         vision._max_pool_3x3_s2 = lambda x, padding: vision._pool9_max(x, ((padding, padding),) * 2)
+    if spec.get("pool") == "interior_pad_backward":  # the hand-written backward as first built (sixth session)
+        from ditjax import vision
+        vision.POOL_BACKWARD = "interior_pad"
 
 
 def _maybe_profile(spec, fn, result):
@@ -513,7 +516,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_direct_stem", " (direct 7x7 stem conv)", stem="direct"),
                   train_bf16("train_bf16_reduce_window_pool", " (reduce_window max pool)", pool="reduce_window"),
                   train_bf16("train_bf16_autodiff_pool", " (nine-slice max pool, autodiff backward)",
-                             pool="nine_slice_autodiff")]
+                             pool="nine_slice_autodiff"),
+                  train_bf16("train_bf16_interior_pad_pool", " (max pool backward as interior-padded copies)",
+                             pool="interior_pad_backward")]
         graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
                                "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
         first += [lat_b1["lat_b1_default"], lat_b1["lat_b1_plain"], lat_b1["lat_b1_unroll"], lat_b1["lat_b1_vmapcams"],

@@ -118,10 +118,9 @@ def _max_pool_3x3_s2(x, padding):
     The forward is the maximum of nine strided slices, which XLA fuses into one kernel. The backward is
     hand-written (`_pool9`): the forward keeps, per output cell, which of the nine window cells won (int8), and
     the backward routes each output gradient to that one cell, like `lax.reduce_window`'s select-and-scatter
-    (2.3 ms of a 68 ms dit_release training step on an H200) but as one elementwise fusion. Autodiff through the
-    nine `maximum`s instead kept eight intermediate maps and recomputed their selects for every input cell (4.7
-    ms of a 71.7 ms step on an H100, benchmarks/RESULTS.md). At ties the first window cell in row-major order
-    wins, as in torch.nn.MaxPool2d.
+    but as one elementwise fusion. At ties the first window cell in row-major order wins, as in
+    torch.nn.MaxPool2d. On an H100 the hand-written backward made the dit_release bf16 step 65.7 ms against
+    69.2 ms for autodiff through the nine `maximum`s (benchmarks/RESULTS.md, seventh session).
     """
     h, w = x.shape[1:3]
     if isinstance(padding, int):
@@ -161,19 +160,51 @@ def _pool9_fwd(x, geom):
     return out, arg
 
 
+# How `_pool9`'s backward lays the routed gradient back onto the input grid: "parity" (the default) or
+# "interior_pad" (the sixth session's form, kept as the suite's A/B baseline). Both give the same numbers.
+POOL_BACKWARD = "parity"
+
+
 def _pool9_bwd(geom, arg, g):
-    h, w, ((top, bottom), (left, right)) = geom
-    n, ho, wo, c = g.shape
-    hp, wp = h + top + bottom, w + left + right
-    zero, g32 = jnp.zeros((), jnp.float32), g.astype(jnp.float32)
-    dxp = None
-    for k in range(9):  # window cell (i, j) of output (r, s) is padded input cell (2r + i, 2s + j)
-        i, j = divmod(k, 3)
-        part = jnp.where(arg == k, g32, zero)
-        part = jax.lax.pad(part, zero, ((0, 0, 0), (i, hp - i - 2 * ho + 1, 1), (j, wp - j - 2 * wo + 1, 1),
-                                        (0, 0, 0)))
-        dxp = part if dxp is None else dxp + part
+    """Each output gradient to its window's winning cell (arg), accumulated in float32."""
+    if POOL_BACKWARD not in ("parity", "interior_pad"):
+        raise ValueError(f"vision.POOL_BACKWARD must be 'parity' or 'interior_pad', got {POOL_BACKWARD!r}")
+    h, w, ((top, _), (left, _)) = geom
+    g32 = g.astype(jnp.float32)
+    part = [[jnp.where(arg == 3 * i + j, g32, 0.0) for j in range(3)] for i in range(3)]  # window cell (i, j)
+    grid = _pool9_grad_parity if POOL_BACKWARD == "parity" else _pool9_grad_interior_pad
+    dxp = grid(part, geom)  # on the padded grid, from its origin
     return (dxp[:, top:top + h, left:left + w, :].astype(g.dtype),)
+
+
+def _pool9_grad_parity(part, geom):
+    """Padded cell p of an axis gets window offset i of output r where p = 2r + i: even p = 2t from offsets
+    0 (r = t) and 2 (r = t - 1), odd p = 2t + 1 from offset 1 (r = t). So each axis is two planes of
+    one-cell shifts, interleaved; the whole gradient is one fusion of short pads, with no strided scatter.
+    Covers 2 Ho + 2 >= the padded size (which is 2 Ho + 1 or 2 Ho + 2) cells per axis."""
+    def interleave(p0, p1, p2, axis):
+        def pad(v, lo, hi):
+            return jnp.pad(v, [(lo, hi) if d == axis else (0, 0) for d in range(v.ndim)])
+        planes = jnp.stack([pad(p0, 0, 1) + pad(p2, 1, 0), pad(p1, 0, 1)], axis=axis + 1)
+        shape = list(planes.shape)
+        shape[axis:axis + 2] = [shape[axis] * 2]
+        return planes.reshape(shape)
+    rows = [interleave(part[0][j], part[1][j], part[2][j], axis=1) for j in range(3)]
+    return interleave(*rows, axis=2)
+
+
+def _pool9_grad_interior_pad(part, geom):
+    """The same gradient as nine stride-2 (interior-padded) copies, summed."""
+    h, w, ((top, bottom), (left, right)) = geom
+    n, ho, wo, c = part[0][0].shape
+    hp, wp = h + top + bottom, w + left + right
+    dxp = None
+    for i in range(3):
+        for j in range(3):
+            spread = jax.lax.pad(part[i][j], jnp.float32(0), ((0, 0, 0), (i, hp - i - 2 * ho + 1, 1),
+                                                              (j, wp - j - 2 * wo + 1, 1), (0, 0, 0)))
+            dxp = spread if dxp is None else dxp + spread
+    return dxp
 
 
 _pool9.defvjp(_pool9_fwd, _pool9_bwd)

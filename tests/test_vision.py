@@ -445,9 +445,15 @@ def _pool_grad_reference(x, g, pads):
     return dx
 
 
+POOL_BACKWARDS = ["parity", "interior_pad"]  # vision.POOL_BACKWARD: the default and the suite's A/B baseline
+
+
+@pytest.mark.parametrize("backward", POOL_BACKWARDS)
 @pytest.mark.parametrize("padding", [1, "SAME"])  # resnet18_gn (torch padding 1) and resnet26_film (flax SAME)
-def test_max_pool_matches_reduce_window(padding):
-    """The nine-slice max pool equals lax.reduce_window in value and gradient (random data: no ties)."""
+def test_max_pool_matches_reduce_window(padding, backward, monkeypatch):
+    """The nine-slice max pool equals lax.reduce_window in value and gradient (random data: no ties); the odd
+    and even sizes cover padded grids of 2 Ho + 1 and 2 Ho + 2 cells."""
+    monkeypatch.setattr(vision, "POOL_BACKWARD", backward)
     x = jax.random.normal(jax.random.PRNGKey(0), (2, 14, 11, 3))
 
     def ref(x):
@@ -462,10 +468,12 @@ def test_max_pool_matches_reduce_window(padding):
     np.testing.assert_allclose(np.asarray(g_got), np.asarray(g_ref), atol=1e-6)
 
 
+@pytest.mark.parametrize("backward", POOL_BACKWARDS)
 @pytest.mark.parametrize("padding", [1, "SAME"])
-def test_max_pool_gradient_at_ties_goes_to_the_first_cell(padding):
+def test_max_pool_gradient_at_ties_goes_to_the_first_cell(padding, backward, monkeypatch):
     """With many ties (a ReLU's zeros, small integers), each output's gradient goes to exactly one cell, the
     first maximal one of its window, as in torch.nn.MaxPool2d; the gradient's total is the output gradient's."""
+    monkeypatch.setattr(vision, "POOL_BACKWARD", backward)
     rng = np.random.default_rng(0)
     x = np.maximum(rng.integers(-2, 3, (2, 12, 9, 2)), 0).astype(np.float32)
     pads = ((1, 1), (1, 1)) if padding == 1 else jax.lax.padtype_to_pads((12, 9), (3, 3), (2, 2), padding)
@@ -479,6 +487,13 @@ def test_max_pool_gradient_at_ties_goes_to_the_first_cell(padding):
         jnp.asarray(x, jnp.bfloat16))
     assert dx16.dtype == jnp.bfloat16
     np.testing.assert_allclose(np.asarray(dx16, np.float32), dx, atol=0.02 * np.abs(dx).max())
+
+
+def test_max_pool_backward_switch_rejects_unknown_names(monkeypatch):
+    monkeypatch.setattr(vision, "POOL_BACKWARD", "scatter")
+    x = jnp.ones((1, 6, 6, 1))
+    with pytest.raises(ValueError, match="POOL_BACKWARD"):
+        jax.grad(lambda x: jnp.sum(vision._max_pool_3x3_s2(x, 1)))(x)
 
 
 def test_space_to_depth_stem_equals_the_direct_conv():
