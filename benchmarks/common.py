@@ -36,6 +36,27 @@ def time_calls(fn, n: int, warmup: int = 3, sync=None) -> np.ndarray:
     return np.asarray(times)
 
 
+def time_back_to_back(fn, n: int, warmup: int = 3, sync=None, blocks: int = 3) -> float:
+    """Seconds per call of `n` calls of `fn()` issued back to back with one `sync` at the end (the median of
+    `blocks` such blocks): what a training loop that does not wait for each step sees, since the host
+    dispatches the next step while the device runs this one. `time_calls` syncs after every call, so it also
+    counts the device's idle time between the sync and the next step's first kernel."""
+    out = None
+    for _ in range(warmup):
+        out = fn()
+    if sync:
+        sync(out)
+    per_call = []
+    for _ in range(blocks):
+        t0 = time.perf_counter()
+        for _ in range(n):
+            out = fn()
+        if sync:
+            sync(out)
+        per_call.append((time.perf_counter() - t0) / n)
+    return float(np.median(per_call))
+
+
 def jaxpr_flops(fn, *args) -> float:
     """Matmul + convolution FLOPs of fn(*args), counted on its jaxpr (2 per multiply-add).
 

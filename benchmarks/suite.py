@@ -33,7 +33,7 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RELEASE, jaxpr_flops, markdown_table, profile_markdown, time_calls  # noqa: E402
+from common import RELEASE, jaxpr_flops, markdown_table, profile_markdown, time_back_to_back, time_calls  # noqa: E402
 import harness  # noqa: E402
 
 ROLLOUT_CAMS = ("cam_high", "cam_low", "cam_right_wrist")
@@ -145,9 +145,11 @@ def setup_train_ours(spec):
     def timed():
         t = time_calls(one, spec.get("iters", 20), warmup=3, sync=_ready)
         ms = float(np.median(t)) * 1e3
+        b2b = time_back_to_back(one, spec.get("iters", 20), warmup=1, sync=_ready) * 1e3
         return _maybe_profile(spec, one, {
             "impl": "ditjax", "preset": spec["preset"] + spec.get("label", ""), "dtype": spec["dtype"], "image": size,
-            "batch": batch, "ms": ms, "p90_ms": float(np.percentile(t, 90)) * 1e3, "samples_s": batch / (ms / 1e3),
+            "batch": batch, "ms": ms, "p90_ms": float(np.percentile(t, 90)) * 1e3, "ms_b2b": b2b,
+            "samples_s": batch / (ms / 1e3),
             "gflop": flops / 1e9, "params_m": ditjax.count_params(state.params) / 1e6, "peak_gib": _peak_gib()})
     return timed
 
@@ -239,10 +241,12 @@ def setup_train_ref(spec):
     torch.cuda.reset_peak_memory_stats()
 
     def timed():
-        t = time_calls(one, spec.get("iters", 20), warmup=3, sync=lambda o: torch.cuda.synchronize())
+        sync = lambda o: torch.cuda.synchronize()
+        t = time_calls(one, spec.get("iters", 20), warmup=3, sync=sync)
         ms = float(np.median(t)) * 1e3
+        b2b = time_back_to_back(one, spec.get("iters", 20), warmup=1, sync=sync) * 1e3
         return {"impl": "reference", "preset": "dit_release", "dtype": mode, "image": 224, "batch": batch, "ms": ms,
-                "p90_ms": float(np.percentile(t, 90)) * 1e3, "samples_s": batch / (ms / 1e3),
+                "p90_ms": float(np.percentile(t, 90)) * 1e3, "ms_b2b": b2b, "samples_s": batch / (ms / 1e3),
                 "params_m": sum(p.numel() for p in agent.parameters()) / 1e6,
                 "peak_gib": torch.cuda.max_memory_allocated() / 2 ** 30}
     return timed
@@ -570,15 +574,19 @@ def write_tables(results, out: Path):
     header = f"bf16 matmul peak measured in this call: {peak:.0f} TFLOP/s (8192^3, jax)\n\n"
     train = [r for r in results if r.get("impl") and "ms" in r]
     refs = [r["ms"] for r in train if r["impl"] == "reference"]
+    refs_b2b = [r["ms_b2b"] for r in train if r["impl"] == "reference" and "ms_b2b" in r]
     for r in train:
         if r.get("gflop") == r.get("gflop") and r.get("gflop"):
             r["mfu"] = r["gflop"] * 1e9 / (r["ms"] / 1e3) / (peak * 1e12)
         if refs:
             r["x_ref_best"] = min(refs) / r["ms"]
+        if refs_b2b and "ms_b2b" in r:
+            r["x_ref_best_b2b"] = min(refs_b2b) / r["ms_b2b"]
     (out / "train_step.md").write_text(header + markdown_table(train, [
         ("impl", "impl"), ("preset", "preset"), ("dtype", "precision"), ("image", "image"), ("batch", "batch"),
         ("ms", "ms/step"), ("samples_s", "samples/s"), ("gflop", "GFLOP/step"), ("mfu", "MFU"),
-        ("peak_gib", "peak GiB"), ("x_ref_best", "x ref best"), ("compile_s", "setup s")]) + "\n")
+        ("peak_gib", "peak GiB"), ("x_ref_best", "x ref best"), ("ms_b2b", "ms/step back to back"),
+        ("x_ref_best_b2b", "x ref best, back to back"), ("compile_s", "setup s")]) + "\n")
     lat = [r for r in results if "p50_ms" in r]
     lat += [dict(x) for r in results for x in r.get("rows", []) if "p50_ms" in x]
     for r in lat:

@@ -96,3 +96,29 @@ def test_rollout_table_compares_each_row_with_the_sequential_loop_at_its_query_r
     assert ratio == {"physics": 20.0, "physics+render+policy q=1": 10.0, "physics+render+policy q=10": 10.0,
                      "sequential C loop + policy q=1": 1.0, "sequential C loop + policy q=10": 1.0}
     assert "| 0.1 |" in lines["physics+render+policy q=1"]          # 62.4 of the 624 TFLOP/s measured in the call
+
+
+def test_back_to_back_timing_syncs_once_per_block_and_reports_time_per_call():
+    import common
+    calls, syncs = [], []
+
+    def fn():
+        time.sleep(0.01)
+        calls.append(time.perf_counter())
+        return len(calls)
+    per_call = common.time_back_to_back(fn, 5, warmup=2, sync=syncs.append, blocks=3)
+    assert len(calls) == 2 + 3 * 5
+    assert syncs == [2, 7, 12, 17]               # after the warm-up, then once at the end of each block
+    assert 0.01 <= per_call < 0.05
+
+
+def test_train_table_compares_back_to_back_times_with_the_reference_too(tmp_path):
+    import suite
+    rows = [{"bf16_tflops": 600.0},
+            {"impl": "reference", "preset": "dit_release", "dtype": "bf16_compile", "ms": 60.0, "ms_b2b": 50.0},
+            {"impl": "ditjax", "preset": "dit_release", "dtype": "bf16", "ms": 30.0, "ms_b2b": 40.0, "gflop": 9000.0}]
+    suite.write_tables(rows, tmp_path)
+    ours = next(ln for ln in (tmp_path / "train_step.md").read_text().splitlines() if ln.startswith("| ditjax"))
+    cells = [c.strip() for c in ours.strip("|").split("|")]
+    assert cells[10:13] == ["2", "40", "1.25"]   # x ref best (synced), ms back to back, x ref best back to back
+    assert cells[8] == "0.5"                     # MFU: 9 TFLOP in 30 ms of a 600 TFLOP/s card
