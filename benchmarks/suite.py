@@ -65,6 +65,9 @@ def _apply_variant(spec):
     if spec.get("stem") == "direct":
         from ditjax import vision
         vision.STEM_SPACE_TO_DEPTH = False
+    if spec.get("stem") == "s2d_12ch":  # space-to-depth stem without the zero channel (before the seventh session)
+        from ditjax import vision
+        vision.STEM_PAD_CHANNELS = False
     if spec.get("pool") == "reduce_window":
         import jax
         from ditjax import vision
@@ -518,6 +521,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_gn_two_pass", " (two-pass GroupNorm)", gn="two_pass"),
                   train_bf16("train_bf16_gn_custom_vjp", " (GroupNorm hand-written backward)", gn="custom_vjp"),
                   train_bf16("train_bf16_direct_stem", " (direct 7x7 stem conv)", stem="direct"),
+                  train_bf16("train_bf16_stem_12ch", " (space-to-depth stem, 12 channels)", stem="s2d_12ch"),
                   train_bf16("train_bf16_reduce_window_pool", " (reduce_window max pool)", pool="reduce_window"),
                   train_bf16("train_bf16_autodiff_pool", " (nine-slice max pool, autodiff backward)",
                              pool="nine_slice_autodiff"),

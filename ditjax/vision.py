@@ -247,8 +247,12 @@ def _resnet18_init(key) -> dict:
 
 # The 7x7/2 stem conv sees 3 input channels, a shape tensor-core conv kernels handle badly (the H200 profile
 # of a dit_release step: 2.7 ms forward + 1.6 ms weight gradient for 0.1 TFLOP). STEM_SPACE_TO_DEPTH computes
-# the same conv as a 4x4/1 conv over 2x2 space-to-depth blocks (12 channels); False: the direct conv.
+# the same conv as a 4x4/1 conv over 2x2 space-to-depth blocks; False: the direct conv (3.5 ms slower per
+# H100 step, benchmarks/RESULTS.md). STEM_PAD_CHANNELS gives an odd channel count one zero channel first, so
+# RGB makes 16 block channels rather than 12: bf16 tensor-core convolutions want a multiple of 8, and XLA
+# otherwise pads 12 to 16 itself in separate kernels before the conv and its weight gradient.
 STEM_SPACE_TO_DEPTH = True
+STEM_PAD_CHANNELS = True
 
 
 def stem_conv_s2d(params, x):
@@ -256,13 +260,16 @@ def stem_conv_s2d(params, x):
 
     Padded by 3, output pixel o reads padded rows 2o..2o+6; a zero 8th kernel row makes that 2o..2o+7, which
     is rows o..o+3 of the 2x2 blocks: a 4x4 VALID conv over [B, H/2+3, W/2+3, 4C] with the kernel regrouped.
+    With STEM_PAD_CHANNELS an odd C first gets a zero channel (and zero weights): the same numbers.
     """
     b, h, w, c = x.shape
     k = params["w"].astype(x.dtype)                                   # [7, 7, C, O]
     o = k.shape[-1]
-    k = jnp.pad(k, ((0, 1), (0, 1), (0, 0), (0, 0)))                  # [8, 8, C, O], zero last row/column
+    extra = c % 2 if STEM_PAD_CHANNELS else 0
+    k = jnp.pad(k, ((0, 1), (0, 1), (0, extra), (0, 0)))              # [8, 8, C', O], zero last row/column
+    xp = jnp.pad(x, ((0, 0), (3, 3), (3, 3), (0, extra)))
+    c += extra
     k = k.reshape(4, 2, 4, 2, c, o).transpose(0, 2, 1, 3, 4, 5).reshape(4, 4, 4 * c, o)
-    xp = jnp.pad(x, ((0, 0), (3, 3), (3, 3), (0, 0)))
     hb, wb = (h + 6) // 2, (w + 6) // 2
     xs = xp.reshape(b, hb, 2, wb, 2, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hb, wb, 4 * c)
     return nn.conv({"w": k}, xs, stride=1, padding="VALID")

@@ -496,13 +496,19 @@ def test_max_pool_backward_switch_rejects_unknown_names(monkeypatch):
         jax.grad(lambda x: jnp.sum(vision._max_pool_3x3_s2(x, 1)))(x)
 
 
-def test_space_to_depth_stem_equals_the_direct_conv():
-    """The ResNet-18 stem as a 4x4 conv over 2x2 blocks is the 7x7/2 conv: values and weight gradient."""
-    p = nn.conv_init(jax.random.PRNGKey(0), 7, 3, 16)
-    x = jax.random.normal(jax.random.PRNGKey(1), (2, 32, 20, 3))
+@pytest.mark.parametrize("c, pad_channels, block_channels", [(3, True, 16), (3, False, 12), (4, True, 16)])
+def test_space_to_depth_stem_equals_the_direct_conv(c, pad_channels, block_channels, monkeypatch):
+    """The ResNet-18 stem as a 4x4 conv over 2x2 blocks is the 7x7/2 conv: values and weight gradient, with
+    RGB's block channels padded to 16 (STEM_PAD_CHANNELS) or left at 12; an even channel count is not padded."""
+    monkeypatch.setattr(vision, "STEM_PAD_CHANNELS", pad_channels)
+    p = nn.conv_init(jax.random.PRNGKey(0), 7, c, 16)
+    x = jax.random.normal(jax.random.PRNGKey(1), (2, 32, 20, c))
     direct = nn.conv(p, x, stride=2, padding=3)
     s2d = vision.stem_conv_s2d(p, x)
     assert s2d.shape == direct.shape == (2, 16, 10, 16)
+    convs = [e for e in jax.make_jaxpr(lambda p, x: vision.stem_conv_s2d(p, x))(p, x).jaxpr.eqns  # uncached
+             if e.primitive.name == "conv_general_dilated"]
+    assert [e.invars[0].aval.shape for e in convs] == [(2, 19, 13, block_channels)]
     np.testing.assert_allclose(np.asarray(s2d), np.asarray(direct), atol=1e-5)
     w = jax.random.normal(jax.random.PRNGKey(2), direct.shape)
     g_direct = jax.grad(lambda p: jnp.sum(nn.conv(p, x, stride=2, padding=3) * w))(p)["w"]
