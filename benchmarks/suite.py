@@ -33,7 +33,8 @@ from pathlib import Path
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from common import RELEASE, jaxpr_flops, markdown_table, profile_markdown, time_back_to_back, time_calls  # noqa: E402
+from common import (RELEASE, markdown_table, model_flops, profile_markdown,  # noqa: E402
+                    time_back_to_back, time_calls)
 import harness  # noqa: E402
 
 ROLLOUT_CAMS = ("cam_high", "cam_low", "cam_right_wrist")
@@ -137,7 +138,7 @@ def setup_train_ours(spec):
         "actions": rng.uniform(-1, 1, size=(batch, cfg.chunk, cfg.action_dim)).astype(np.float32),
         "action_mask": np.ones((batch, cfg.chunk), bool)})
     step_fn = T.make_train_step(policy, tcfg, jax.random.PRNGKey(1))
-    flops = jaxpr_flops(step_fn, state, data)
+    flops = model_flops(lambda: T.make_train_step(policy, tcfg, jax.random.PRNGKey(1)), state, data)
     step = T.jit_train_step(step_fn).lower(state, data).compile()
     holder = {"s": state}
 
@@ -200,7 +201,7 @@ def setup_train_part(spec):
             return jnp.mean(jnp.square(eps.astype(jnp.float32) - noise))
         args = (params, tokens, actions)
     grad = jax.value_and_grad(loss)
-    flops = jaxpr_flops(grad, *args)
+    flops = model_flops(lambda: jax.value_and_grad(loss), *args)
     fn = jax.jit(grad).lower(*args).compile()
 
     def timed():
@@ -277,7 +278,7 @@ def setup_latency_ours(spec):
 
     def sample(p, o, k):
         return unnormalize(stats, policy.sample(p, o, k, **kw))
-    flops = jaxpr_flops(sample, params, obs, key)
+    flops = model_flops(lambda: lambda p, o, k: sample(p, o, k), params, obs, key)
     fn = jax.jit(sample).lower(params, obs, key).compile()
 
     def timed():
@@ -369,7 +370,7 @@ def _policy_query_flops(size, preset):
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
     obs = {"images": {c: jax.ShapeDtypeStruct((1, size, size, 3), np.uint8) for c in ROLLOUT_CAMS},
            "proprio": jax.ShapeDtypeStruct((1, 14), np.float32)}
-    return jaxpr_flops(policy.sample, params, obs, jax.random.PRNGKey(0))
+    return model_flops(lambda: policy.sample, params, obs, jax.random.PRNGKey(0))
 
 
 def setup_rollout(spec):

@@ -8,7 +8,7 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from common import busy_time, jaxpr_flops, kernel_class  # noqa: E402
+from common import busy_time, jaxpr_flops, kernel_class, model_flops  # noqa: E402
 
 
 def test_matmul_conv_scan_cond_and_grad_counts():
@@ -42,3 +42,19 @@ def test_kernel_profile_helpers():
     assert kernel_class("sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32") == "convolution (cuDNN)"
     assert kernel_class("nvjet_sm90_tst_128x232_64x4_2x1_v_bz_coopA_NNT") == "matmul (cuBLAS/cutlass)"
     assert kernel_class("input_reduce_fusion_104") == "reduction fusion (norm statistics, sums)"
+
+
+def test_model_flops_count_the_direct_stem_and_leave_the_running_form_alone():
+    """MFU's FLOPs: the ResNet-18 stem as the 7x7 conv the model specifies, not the space-to-depth form (with
+    its zero taps and zero channel) that runs; the stem switch is restored and the program traced afterwards
+    runs the space-to-depth form."""
+    from ditjax import nn, vision
+    p = nn.conv_init(jax.random.PRNGKey(0), 7, 3, 8)
+    x = jnp.ones((2, 16, 16, 3))
+
+    def stem(p, x):  # the stem as `_resnet18_apply` picks it
+        return vision.stem_conv_s2d(p, x) if vision.STEM_SPACE_TO_DEPTH else nn.conv(p, x, stride=2, padding=3)
+    direct = 2 * (2 * 8 * 8 * 8) * (7 * 7 * 3)                 # [2, 8, 8, 8] outputs, 7x7x3 taps each
+    assert model_flops(lambda: lambda p, x: stem(p, x), p, x) == direct
+    assert vision.STEM_SPACE_TO_DEPTH is True
+    assert jaxpr_flops(stem, p, x) == 2 * (2 * 8 * 8 * 8) * (4 * 4 * 16)   # what runs: 4x4 taps over 16 channels
