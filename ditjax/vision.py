@@ -172,12 +172,12 @@ def _pool9_bwd(geom, arg, g):
     h, w, ((top, _), (left, _)) = geom
     g32 = g.astype(jnp.float32)
     part = [[jnp.where(arg == 3 * i + j, g32, 0.0) for j in range(3)] for i in range(3)]  # window cell (i, j)
-    grid = _pool9_grad_parity if POOL_BACKWARD == "parity" else _pool9_grad_interior_pad
-    dxp = grid(part, geom)  # on the padded grid, from its origin
+    # on the padded grid, from its origin
+    dxp = _pool9_grad_parity(part) if POOL_BACKWARD == "parity" else _pool9_grad_interior_pad(part, geom)
     return (dxp[:, top:top + h, left:left + w, :].astype(g.dtype),)
 
 
-def _pool9_grad_parity(part, geom):
+def _pool9_grad_parity(part):
     """Padded cell p of an axis gets window offset i of output r where p = 2r + i: even p = 2t from offsets
     0 (r = t) and 2 (r = t - 1), odd p = 2t + 1 from offset 1 (r = t). So each axis is two planes of
     one-cell shifts, interleaved; the whole gradient is one fusion of short pads, with no strided scatter.
