@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # Issue-6 end-to-end check on one GPU: scripted demos -> train a DiT-Block Policy -> evaluate N episodes.
 #   bash benchmarks/aloha_train_eval.sh TASK STEPS EPISODES [PRESET] [MAX_MINUTES]
-# Environment: DEMOS (50), SIZE (image side, 128), BATCH (128), EMA (0.999), QUERY (1).
+# Environment: DEMOS (50), SIZE (image side, 128), BATCH (128), EMA (0.999), QUERY (1); CHUNKED=1 adds a
+# second evaluation with chunked execution (no ensembling, a query every 10 steps).
 # Writes the training log, loss curve, evaluation report and a video into $OUT.
 set -uo pipefail
 TASK=${1:-aloha_transfer_cube}; STEPS=${2:-4000}; EPISODES=${3:-500}; PRESET=${4:-dit_release}; MAXMIN=${5:-5}
@@ -28,3 +29,10 @@ python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-e
   2>&1 | grep -v "it/s\|ep/s" | tail -8
 echo "evaluation took $((SECONDS - t2)) s"
 cp "$RUN/eval/report.json" "$OUT/${TASK}_report.json"; cp "$RUN/eval/run0_episode0.mp4" "$OUT/${TASK}_episode0.mp4" 2>/dev/null
+if [ "${CHUNKED:-0}" = 1 ]; then
+  t3=$SECONDS
+  python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-every 10 --ensemble none --videos 0 \
+    --out "$RUN/eval_chunked" 2>&1 | grep -v "it/s\|ep/s" | tail -8
+  echo "chunked evaluation took $((SECONDS - t3)) s"
+  cp "$RUN/eval_chunked/report.json" "$OUT/${TASK}_report_chunked.json"
+fi
