@@ -7,7 +7,8 @@ Writes DIR/train_step.md, DIR/latency.md, DIR/rollout.md (rewritten after every 
 what finished), DIR/results.json and one log per case under DIR/logs/. See benchmarks/harness.py for how
 cases share the card without sharing timed regions. Cases:
   train    ditjax dit_release bf16/f32 at batch 150 (3 x 224x224), dit_paper bf16, the 128x128 config the
-           issue-6 runs train, the reference (its own code) under bf16 autocast with and without
+           issue-6 runs train (the step alone, and train.py's whole loop on synthetic episodes, with the
+           host-to-device copy in the data thread or in the loop's), the reference (its own code) under bf16 autocast with and without
            torch.compile, and the step split into its parts (ResNets only, transformer only).
   latency  policy.sample at batch 1 (bf16) for each sampling variant (plain loop / modulation plan (default) /
            plan + unrolled steps / plan + vmapped camera tokenizers), batch 64 bf16 and f32, and the
@@ -155,6 +156,57 @@ def setup_train_ours(spec):
             "batch": batch, "ms": ms, "p90_ms": float(np.percentile(t, 90)) * 1e3, "ms_b2b": b2b,
             "samples_s": batch / (ms / 1e3),
             "gflop": flops / 1e9, "params_m": ditjax.count_params(state.params) / 1e6, "peak_gib": _peak_gib()})
+    return timed
+
+
+def _synthetic_episodes(folder: Path, episodes: int, size: int, cameras, steps: int = 400, dim: int = 14):
+    """ALOHA-shaped episodes of random pixels and actions (only the shapes matter for timing)."""
+    from ditjax.data import Episode, write_episode
+    rng = np.random.default_rng(0)
+    for e in range(episodes):
+        ep = Episode(images={c: rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8) for c in cameras},
+                     proprio=rng.normal(size=(steps, dim)).astype(np.float32),
+                     actions=rng.normal(size=(steps, dim)).astype(np.float32), task="aloha_insertion",
+                     instruction="insert the peg into the socket", fps=50.0, robot="aloha", success=1.0)
+        write_episode(folder / f"episode_{e:06d}.mcap", ep)
+
+
+def setup_train_loop(spec):
+    """`train.py`'s whole loop (data thread, host-to-device copies, the step with augmentation and EMA, metrics
+    read a step late) on synthetic episodes of the issue-6 shape, so its steps/s sits beside the step alone
+    (`train_ours_small`). Setup runs a few steps to fill a compilation cache; the timed run loads from it, and
+    its rate is the median of the metrics log's windows after the first."""
+    import functools
+    import tempfile
+    from ditjax import train as T
+    T.DEVICE_PUT_IN_THREAD = spec.get("put_in_thread", True)
+    import train as cli
+    size, batch = spec["image"], spec["batch"]
+    root = Path(tempfile.mkdtemp(prefix="ditjax_loop_"))
+    _synthetic_episodes(root / "data", spec.get("episodes", 12), size, RELEASE["cameras"])
+    every = spec.get("log_every", 25)
+    args = ["--data", str(root / "data"), "--preset", spec["preset"], "--steps", "14000", "--batch-size",
+            str(batch), "--bf16", "--ema", "0.999", "--set", "warmup_steps=200", "--log-every", str(every),
+            "--save-every", "0", "--no-progress", "--compile-cache", str(root / "xla")]
+    real_fit = T.fit
+
+    def run(out: Path, n: int):
+        T.fit = functools.partial(real_fit, max_steps_this_run=n)
+        try:
+            if cli.main(args + ["--out", str(out)]) != 0:
+                raise RuntimeError("train.py failed")
+        finally:
+            T.fit = real_fit
+        return [json.loads(x) for x in (out / "metrics.jsonl").read_text().splitlines() if x.strip()]
+    run(root / "warm", 3)
+
+    def timed():
+        rows = run(root / "run", spec.get("steps", 250))
+        rates = [r["steps_per_s"] for r in rows if "steps_per_s" in r][1:]
+        ms = 1e3 / float(np.median(rates))
+        return {"impl": "ditjax", "preset": spec["preset"] + spec.get("label", ""), "dtype": "bf16", "image": size,
+                "batch": batch, "ms": ms, "samples_s": batch / (ms / 1e3), "windows": len(rates),
+                "peak_gib": _peak_gib()}
     return timed
 
 
@@ -453,6 +505,7 @@ def setup_sequential(spec):
 
 
 SETUPS = {"peak": setup_peak, "train_ours": setup_train_ours, "train_part": setup_train_part,
+          "train_loop": setup_train_loop,
           "train_ref": setup_train_ref,
           "latency_ours": setup_latency_ours, "latency_ref": setup_latency_ref, "rollout": setup_rollout,
           "sequential": setup_sequential}
@@ -498,8 +551,14 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                         mem=0.26),
                       C("train_ref_tf32", me, dict(kind="train_ref", mode="tf32", batch=sc["batch"], reference=ref),
                         mem=0.26)]  # torch is not capped: these shares book its peaks (H100: 11.6, 17.7, 19.5 GiB)
-        first += [C("train_ours_small", me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["small_batch"],
-                                                 image=sc["small_image"]), mem=0.1),
+        small = dict(preset=pre, batch=sc["small_batch"], image=sc["small_image"])
+        first += [C("train_ours_small", me, dict(kind="train_ours", dtype="bf16", augment=True, profile=5,
+                                                 label=" (step alone, augmented)", **small), mem=0.1),
+                  # the same shape through train.py's loop, with the copy in the data thread (default) and not
+                  C("train_loop_small", me, dict(kind="train_loop", label=" (train.py loop)", **small), mem=0.17),
+                  C("train_loop_small_main_put", me, dict(kind="train_loop", put_in_thread=False,
+                                                          label=" (train.py loop, copy in the loop's thread)",
+                                                          **small), mem=0.17),
                   C("train_ours_paper_bf16", me, dict(kind="train_ours", preset=sc["paper"], dtype="bf16",
                                                       batch=sc["batch"], image=img), mem=0.2)]
         extras += [C("train_ours_f32", me, dict(kind="train_ours", preset=pre, dtype="f32", batch=sc["batch"],

@@ -337,6 +337,19 @@ def test_prefetch_puts_batches_on_device(dataset):
     jax.tree_util.tree_map(lambda d, h: np.testing.assert_array_equal(np.asarray(d), h), batches[0], expected)
 
 
+def test_prefetch_transform_runs_before_the_device_copy(dataset):
+    def add_goal(batch):  # a host-side numpy hook, like train.py's goal lookup
+        assert isinstance(batch["proprio"], np.ndarray)
+        return dict(batch, goal=batch["proprio"][:, :1] * 2)
+    sharding = jax.sharding.SingleDeviceSharding(jax.devices()[0])
+    with iterate(dataset, 4, seed=0, start_step=1, sharding=sharding, num_steps=1, transform=add_goal) as it:
+        (batch,) = list(it)
+    expected = dataset.sample(batch_indices(0, 1, 4, len(dataset)))
+    assert isinstance(batch["goal"], jax.Array)
+    np.testing.assert_array_equal(np.asarray(batch["goal"]), expected["proprio"][:, :1] * 2)
+    np.testing.assert_array_equal(np.asarray(batch["actions"]), expected["actions"])
+
+
 def test_prefetch_surfaces_loader_errors(dataset):
     class FailsOnSecondBatch:
         calls = 0

@@ -269,7 +269,7 @@ def _put(q: queue.Queue, stop: threading.Event, item) -> bool:
     return False
 
 
-def _produce(q, stop, dataset, batch_size, seed, start_step, stop_at, to_device):
+def _produce(q, stop, dataset, batch_size, seed, start_step, stop_at, to_device, transform):
     """Worker loop; it holds no reference to the iterator, so an abandoned iterator is collected and stops it."""
     import jax
 
@@ -280,7 +280,10 @@ def _produce(q, stop, dataset, batch_size, seed, start_step, stop_at, to_device)
         while not stop.is_set() and (stop_at is None or step < stop_at):
             # Every process draws the same global batch order and loads only its own slice.
             idx = batch_indices(seed, step, batch_size, len(dataset))[proc * local:(proc + 1) * local]
-            if not _put(q, stop, (step, to_device(dataset.sample(idx)))):
+            batch = dataset.sample(idx)
+            if transform is not None:
+                batch = transform(batch)
+            if not _put(q, stop, (step, to_device(batch))):
                 return
             step += 1
         _put(q, stop, (None, StopIteration()))
@@ -291,7 +294,7 @@ def _produce(q, stop, dataset, batch_size, seed, start_step, stop_at, to_device)
 class _Prefetcher:
     """Iterator over batches of steps start_step, start_step+1, ... produced by a background thread."""
 
-    def __init__(self, dataset, batch_size, seed, start_step, sharding, prefetch, num_steps):
+    def __init__(self, dataset, batch_size, seed, start_step, sharding, prefetch, num_steps, transform=None):
         import jax  # only needed here; keeps the cache and sampler usable without initialising a backend
 
         n_proc = jax.process_count()
@@ -310,7 +313,7 @@ class _Prefetcher:
         stop_at = None if num_steps is None else start_step + num_steps
         self._thread = threading.Thread(
             target=_produce, name="ditjax-prefetch", daemon=True,
-            args=(self._queue, self._stop, dataset, batch_size, seed, start_step, stop_at, to_device))
+            args=(self._queue, self._stop, dataset, batch_size, seed, start_step, stop_at, to_device, transform))
         self._thread.start()
 
     def __iter__(self):
@@ -344,11 +347,13 @@ class _Prefetcher:
 
 
 def iterate(dataset: Dataset, batch_size: int, seed: int, start_step: int = 0, sharding=None, prefetch: int = 2,
-            num_steps: int | None = None) -> _Prefetcher:
+            num_steps: int | None = None, transform=None) -> _Prefetcher:
     """Batches for steps start_step, start_step+1, ... (forever, or ``num_steps``), prepared in a thread.
 
-    ``batch_size`` is global; with several processes each loads its slice. With ``sharding`` (e.g.
-    NamedSharding(mesh, P("data"))) batches arrive as device arrays laid out by it. Close it (or use it as a
-    context manager) to stop the thread.
+    ``batch_size`` is global; with several processes each loads its slice. ``transform`` (a host-side
+    ``batch -> batch`` on numpy arrays) runs in the thread too. With ``sharding`` (e.g.
+    NamedSharding(mesh, P("data"))) batches arrive as device arrays laid out by it, copied to the device by
+    the thread, so the copy overlaps the caller's work. Close it (or use it as a context manager) to stop
+    the thread.
     """
-    return _Prefetcher(dataset, batch_size, seed, start_step, sharding, prefetch, num_steps)
+    return _Prefetcher(dataset, batch_size, seed, start_step, sharding, prefetch, num_steps, transform)
