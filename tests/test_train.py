@@ -104,16 +104,13 @@ def test_nan_loss_stops_after_saving_last_good_state(policy, dataset, tmp_path):
 
 
 def test_sigterm_saves_and_stops(policy, dataset, tmp_path):
-    calls = {"n": 0}
-
-    def send_term(batch):
-        calls["n"] += 1
-        if calls["n"] == 2:
+    def send_term(params, step):  # the periodic-eval hook runs in the loop's thread, after step `step`
+        if step == 2:
             os.kill(os.getpid(), signal.SIGTERM)
-        return batch
+        return {}
 
-    state = train_lib.fit(policy, dataset, tcfg(save_every=100), tmp_path / "term", meta={"note": "x"},
-                          progress=False, batch_transform=send_term)
+    state = train_lib.fit(policy, dataset, tcfg(save_every=100, eval_every=1), tmp_path / "term",
+                          meta={"note": "x"}, progress=False, evaluate=send_term)
     assert int(state.step) == 2
     meta = ckpt_lib.load_meta(tmp_path / "term")
     assert meta["step"] == 2 and meta["note"] == "x"
