@@ -201,7 +201,7 @@ def setup_train_loop(spec):
     run(root / "warm", 3)
 
     def timed():
-        rows = run(root / "run", spec.get("steps", 250))
+        rows = run(root / "run", spec.get("steps", 150))
         rates = [r["steps_per_s"] for r in rows if "steps_per_s" in r][1:]
         ms = 1e3 / float(np.median(rates))
         return {"impl": "ditjax", "preset": spec["preset"] + spec.get("label", ""), "dtype": "bf16", "image": size,
