@@ -258,7 +258,7 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
                           sharding=NamedSharding(mesh, P("data")))
     else:                     # the data thread samples; this thread transforms and copies
         batches = iterate(dataset, cfg.batch_size, cfg.seed, start, prefetch=2)  # this process's rows
-    pending, t_last, ran = None, time.perf_counter(), 0
+    pending, t_last, ran, windows = None, time.perf_counter(), 0, 0
     deadline = time.perf_counter() + 60 * cfg.max_minutes if cfg.max_minutes > 0 else float("inf")
     with _StopFlag() as stop:
         try:
@@ -277,6 +277,11 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
                         t_last = now
                         log.write(dict(host, step=pending[0] + 1, steps_per_s=rate, lr=_lr(cfg, pending[0])))
                         bar.set_postfix(loss=f"{float(host['loss']):.4f}", sps=f"{rate:.2f}")
+                        windows += 1
+                        if windows == 2:  # the first window holds the compilation; judge the budget on the second
+                            warning = budget_warning(cfg, pending[0] + 1, rate, deadline - now)
+                            if warning:
+                                print(f"\nwarning: {warning}")
                 pending = (step, metrics)
                 bar.update(1)
                 ran += 1
@@ -305,6 +310,20 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     log.plot()
     print(f"checkpoint: {path}")
     return state
+
+
+def budget_warning(cfg: TrainConfig, step: int, steps_per_s: float, seconds_left: float) -> str | None:
+    """What `fit` prints once when, at the measured rate, `cfg.max_minutes` runs out before `cfg.steps`: the
+    cosine schedule would be cut short (the learning rate still high at the stop), which costs more than
+    a shorter schedule that finishes. None when the budget suffices (or there is none)."""
+    if cfg.max_minutes <= 0 or steps_per_s <= 0:
+        return None
+    end = step + int(steps_per_s * max(seconds_left, 0.0))
+    if end >= cfg.steps:
+        return None
+    return (f"at {steps_per_s:.1f} steps/s the {cfg.max_minutes:g}-minute budget ends near step {end} of {cfg.steps} "
+            f"({100 * end / cfg.steps:.0f}% of the schedule; learning rate {_lr(cfg, end):.2e} there, against "
+            f"{cfg.lr:.2e} at the peak). To finish the schedule in the budget, pass --steps {end} or less")
 
 
 def _lr(cfg: TrainConfig, step: int) -> float:

@@ -200,3 +200,21 @@ def test_cli_writes_checkpoint_metrics_and_curve(data_dir, tmp_path):
     assert (out / "loss_curve.png").stat().st_size > 1000
     with pytest.raises(SystemExit, match="unknown field"):
         train_cli.main(["--data", str(data_dir), "--set", "no_such_field=1"])
+
+
+def test_budget_warning_names_where_the_schedule_would_stop():
+    cfg = train_lib.TrainConfig(steps=1000, warmup_steps=10, lr=3e-4, max_minutes=1.0)
+    msg = train_lib.budget_warning(cfg, step=100, steps_per_s=5.0, seconds_left=60.0)
+    assert "step 400 of 1000" in msg and "40% of the schedule" in msg and "--steps 400" in msg
+    assert f"{train_lib._lr(cfg, 400):.2e}" in msg
+    assert train_lib.budget_warning(cfg, step=100, steps_per_s=20.0, seconds_left=60.0) is None  # it finishes
+    no_budget = train_lib.TrainConfig(steps=1000, max_minutes=0.0)
+    assert train_lib.budget_warning(no_budget, step=100, steps_per_s=1.0, seconds_left=60.0) is None
+
+
+def test_fit_warns_once_when_the_time_budget_cuts_the_schedule(policy, dataset, tmp_path, capsys):
+    # ten minutes cannot cover ten million steps; the run itself stops after four steps
+    state = train_lib.fit(policy, dataset, tcfg(steps=10_000_000, log_every=1, save_every=0, max_minutes=10.0),
+                          tmp_path / "budget", meta={}, progress=False, max_steps_this_run=4)
+    out = capsys.readouterr().out
+    assert out.count("warning: at ") == 1 and "of 10000000" in out and int(state.step) == 4
