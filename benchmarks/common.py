@@ -259,7 +259,7 @@ def kernel_profile(fn, iters: int, trace_dir: str, top: int = 20) -> dict:
     jax.profiler.stop_trace()
     path = sorted(glob.glob(f"{trace_dir}/**/*.xplane.pb", recursive=True), key=os.path.getmtime)[-1]
     data = ProfileData.from_file(path)
-    kernels, spans, names = {}, [], set()
+    events, names = [], set()
     for plane in data.planes:
         if not plane.name.startswith("/device:GPU"):
             continue
@@ -268,31 +268,50 @@ def kernel_profile(fn, iters: int, trace_dir: str, top: int = 20) -> dict:
         streams = [l for l in lines if l.name.lower().startswith("stream")]
         # "XLA Ops"/"XLA Modules" lines repeat the stream events as derived ranges
         for line in streams or [l for l in lines if "xla" not in l.name.lower()]:
-            for e in line.events:
-                kernels.setdefault(e.name, [0.0, 0])
-                kernels[e.name][0] += e.duration_ns
-                kernels[e.name][1] += 1
-                spans.append((e.start_ns, e.start_ns + e.duration_ns))
-    busy = busy_time(spans)
+            events.extend((e.name, e.start_ns, e.duration_ns) for e in line.events)
+    return dict(summarize_kernels(events, iters, wall, top), gpu_lines=sorted(names)[:12])
+
+
+SHORT_KERNEL_US = 5.0  # kernels shorter than this are mostly launch cost: many of them mean a launch-bound call
+
+
+def summarize_kernels(events, iters: int, wall_s: float, top: int = 20) -> dict:
+    """Per-call summary of GPU kernel events (name, start_ns, duration_ns) from `iters` calls: wall, busy
+    (union of intervals), kernel count, time and launches per class, the kernels shorter than
+    SHORT_KERNEL_US (count and time: where launches, not work, set the pace), and the `top` kernels."""
+    kernels = {}
+    for name, _, dur in events:
+        kernels.setdefault(name, [0.0, 0])
+        kernels[name][0] += dur
+        kernels[name][1] += 1
     per = 1e6 * iters  # ns per call -> ms per call
-    classes = {}
-    for name, (ns, _) in kernels.items():
+    classes, launches = {}, {}
+    for name, (ns, n) in kernels.items():
         cls = kernel_class(name)
         classes[cls] = classes.get(cls, 0.0) + ns / per
+        launches[cls] = launches.get(cls, 0) + n / iters
+    short = [dur for _, _, dur in events if dur < SHORT_KERNEL_US * 1e3]
     ranked = sorted(kernels.items(), key=lambda kv: -kv[1][0])[:top]
-    return {"wall_ms": wall * 1e3 / iters, "busy_ms": busy / per, "kernels_per_call": len(spans) / iters,
-            "gpu_lines": sorted(names)[:12],
+    return {"wall_ms": wall_s * 1e3 / iters, "busy_ms": busy_time([(t, t + d) for _, t, d in events]) / per,
+            "kernels_per_call": len(events) / iters,
+            "short_per_call": len(short) / iters, "short_ms": sum(short) / per,
             "classes": dict(sorted(classes.items(), key=lambda kv: -kv[1])),
+            "class_launches": launches,
             "top": [{"kernel": n[:90], "class": kernel_class(n), "ms": ns / per, "calls": c / iters}
                     for n, (ns, c) in ranked]}
 
 
 def profile_markdown(title: str, prof: dict) -> str:
     head = (f"### {title}\n\nper call: wall {prof['wall_ms']:.2f} ms, GPU busy {prof['busy_ms']:.2f} ms "
-            f"({prof['busy_ms'] / max(prof['wall_ms'], 1e-9):.0%}), {prof['kernels_per_call']:.0f} kernels\n\n")
-    cls = markdown_table([{"class": k, "ms": v, "share": v / max(prof['busy_ms'], 1e-9)}
+            f"({prof['busy_ms'] / max(prof['wall_ms'], 1e-9):.0%}), {prof['kernels_per_call']:.0f} kernels")
+    if "short_per_call" in prof:
+        head += (f", of which {prof['short_per_call']:.0f} shorter than {SHORT_KERNEL_US:g} us "
+                 f"({prof['short_ms']:.2f} ms)")
+    head += "\n\n"
+    counts = prof.get("class_launches", {})
+    cls = markdown_table([{"class": k, "ms": v, "share": v / max(prof['busy_ms'], 1e-9), "n": counts.get(k, "")}
                           for k, v in prof["classes"].items()], [("class", "kernel class"), ("ms", "ms/call"),
-                                                                 ("share", "of busy")])
+                                                                 ("share", "of busy"), ("n", "launches/call")])
     top = markdown_table(prof["top"], [("kernel", "kernel"), ("class", "class"), ("ms", "ms/call"),
                                        ("calls", "launches/call")])
     return head + cls + "\n\n" + top + "\n"

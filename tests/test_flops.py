@@ -8,7 +8,8 @@ import jax
 import jax.numpy as jnp
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-from common import busy_time, jaxpr_flops, kernel_class, model_flops  # noqa: E402
+from common import (busy_time, jaxpr_flops, kernel_class, model_flops, profile_markdown,  # noqa: E402
+                    summarize_kernels)
 
 
 def test_matmul_conv_scan_cond_and_grad_counts():
@@ -42,6 +43,27 @@ def test_kernel_profile_helpers():
     assert kernel_class("sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32") == "convolution (cuDNN)"
     assert kernel_class("nvjet_sm90_tst_128x232_64x4_2x1_v_bz_coopA_NNT") == "matmul (cuBLAS/cutlass)"
     assert kernel_class("input_reduce_fusion_104") == "reduction fusion (norm statistics, sums)"
+
+
+def test_kernel_summary_counts_launches_per_class_and_short_kernels():
+    # two calls: each one 100 us convolution and three 2 us elementwise kernels, one of them overlapping it
+    conv = "sm90_xmma_fprop_implicit_gemm_bf16bf16_bf16f32"
+    events = []
+    for call in range(2):
+        t = call * 1_000_000
+        events += [(conv, t, 100_000), ("loop_add_fusion", t + 50_000, 2_000),
+                   ("loop_add_fusion", t + 200_000, 2_000), ("loop_mul_fusion_3", t + 300_000, 2_000)]
+    s = summarize_kernels(events, iters=2, wall_s=2e-3)
+    assert s["wall_ms"] == 1.0 and s["kernels_per_call"] == 4
+    assert s["busy_ms"] == (100_000 + 2 * 2_000) / 1e6          # the overlapping kernel counts once
+    assert s["short_per_call"] == 3 and s["short_ms"] == 3 * 2_000 / 1e6
+    assert s["class_launches"] == {"convolution (cuDNN)": 1, "loop/elementwise fusion": 3}
+    assert s["classes"]["convolution (cuDNN)"] == 0.1
+    assert s["top"][0]["kernel"] == conv and s["top"][1] == {"kernel": "loop_add_fusion", "class":
+                                                             "loop/elementwise fusion", "ms": 0.004, "calls": 2}
+    text = profile_markdown("case", dict(s, gpu_lines=[]))
+    assert "4 kernels, of which 3 shorter than 5 us (0.01 ms)" in text
+    assert "| convolution (cuDNN) | 0.1 | 0.9615 | 1 |" in text
 
 
 def test_model_flops_count_the_direct_stem_and_leave_the_running_form_alone():
