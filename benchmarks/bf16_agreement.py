@@ -1,10 +1,14 @@
 """Issue 8's numerical check: does bf16 training follow the f32 loss curve (within 5%) on a fixed dataset?
 
     python benchmarks/bf16_agreement.py [--data DIR] [--preset tiny] [--steps 2000] [--batch 16] [--out DIR]
+                                        [--floor-seed N]
 
 Trains the same preset twice with `train.py` (same seed, so the same batches, timesteps, noise and dropout
 masks), once in float32 and once with bf16 compute (f32 master weights), and compares the per-step losses
 averaged over windows of 10% of the run. Without --data it uses train.py's built-in default demonstrations.
+With --floor-seed N a third run, f32 at seed N (other batches, noise and initial weights), gives the
+run-to-run spread of the same window means: the noise floor against which the bf16 gap can be read. The
+verdict stays the bf16 gap against the 5% tolerance.
 Writes DIR/agreement.md (the window table and the verdict) and DIR/loss_f32_vs_bf16.png.
 """
 
@@ -41,6 +45,26 @@ def compare(f32: np.ndarray, bf16: np.ndarray, windows: int = 10) -> list[dict]:
     return out
 
 
+def report(runs: dict, preset: str, steps: int, batch: int, floor_seed: int | None = None) -> tuple[str, str]:
+    """The markdown report and the verdict ("pass"/"fail") from the runs' (step, loss) arrays."""
+    table = compare(runs["f32"], runs["bf16"])
+    judged = table[1:]  # the first window is the fast initial drop, where a step's offset dominates
+    worst = max(abs(r["gap"]) for r in judged)
+    verdict = "pass" if worst <= TOLERANCE else "fail"
+    lines = [f"`{preset}`, {steps} steps, batch {batch}, seed 0; windows of {steps // 10} steps; "
+             f"worst gap after the first window {100 * worst:.2f}% (tolerance {100 * TOLERANCE:.0f}%): **{verdict}**",
+             "", "| steps | f32 loss | bf16 loss | gap |", "| --- | --- | --- | --- |"]
+    lines += [f"| {r['steps']} | {r['f32']:.4f} | {r['bf16']:.4f} | {100 * r['gap']:+.2f}% |" for r in table]
+    if floor_seed is not None:
+        floor = compare(runs["f32"], runs[f"f32_seed{floor_seed}"])
+        worst_floor = max(abs(r["gap"]) for r in floor[1:])
+        lines += ["", f"Noise floor, f32 at seed {floor_seed} against seed 0: worst gap after the first window "
+                  f"{100 * worst_floor:.2f}%", "", f"| steps | f32 seed 0 | f32 seed {floor_seed} | gap |",
+                  "| --- | --- | --- | --- |"]
+        lines += [f"| {r['steps']} | {r['f32']:.4f} | {r['bf16']:.4f} | {100 * r['gap']:+.2f}% |" for r in floor]
+    return "\n".join(lines) + "\n", verdict
+
+
 def main(argv=None):
     p = argparse.ArgumentParser()
     p.add_argument("--data", type=Path, default=None)
@@ -48,28 +72,24 @@ def main(argv=None):
     p.add_argument("--steps", type=int, default=2000)
     p.add_argument("--batch", type=int, default=16)
     p.add_argument("--out", type=Path, default=Path("runs/bf16_agreement"))
+    p.add_argument("--floor-seed", type=int, default=None, help="also train f32 at this seed (the noise floor)")
     a = p.parse_args(argv)
     import train
     from ditjax.metrics_log import plot_curves
     runs = {}
-    for name, extra in (("f32", []), ("bf16", ["--bf16"])):
+    plan = [("f32", 0, []), ("bf16", 0, ["--bf16"])]
+    if a.floor_seed is not None:
+        plan.append((f"f32_seed{a.floor_seed}", a.floor_seed, []))
+    for name, seed, extra in plan:
         run = a.out / name
         args = ["--preset", a.preset, "--steps", str(a.steps), "--batch-size", str(a.batch), "--out", str(run),
-                "--log-every", "1", "--save-every", str(a.steps), "--no-progress", "--seed", "0"] + extra
+                "--log-every", "1", "--save-every", str(a.steps), "--no-progress", "--seed", str(seed)] + extra
         if a.data:
             args += ["--data", str(a.data)]
         if train.main(args) != 0:
             raise SystemExit(f"the {name} run failed")
         runs[name] = losses(run)
-    table = compare(runs["f32"], runs["bf16"])
-    judged = table[1:]  # the first window is the fast initial drop, where a step's offset dominates
-    worst = max(abs(r["gap"]) for r in judged)
-    verdict = "pass" if worst <= TOLERANCE else "fail"
-    lines = [f"`{a.preset}`, {a.steps} steps, batch {a.batch}, seed 0; windows of {a.steps // 10} steps; "
-             f"worst gap after the first window {100 * worst:.2f}% (tolerance {100 * TOLERANCE:.0f}%): **{verdict}**",
-             "", "| steps | f32 loss | bf16 loss | gap |", "| --- | --- | --- | --- |"]
-    lines += [f"| {r['steps']} | {r['f32']:.4f} | {r['bf16']:.4f} | {100 * r['gap']:+.2f}% |" for r in table]
-    text = "\n".join(lines) + "\n"
+    text, verdict = report(runs, a.preset, a.steps, a.batch, a.floor_seed)
     print(text)
     (a.out / "agreement.md").write_text(text)
     smooth = {}

@@ -1,5 +1,5 @@
-"""The benchmarks' tooling (benchmarks/common.py): the FLOP counter on hand-countable programs and the
-kernel-profile helpers."""
+"""The benchmarks' tooling (benchmarks/common.py): the FLOP counter on hand-countable programs, the
+kernel-profile helpers, and the bf16 agreement report (benchmarks/bf16_agreement.py)."""
 
 import sys
 from pathlib import Path
@@ -10,6 +10,8 @@ import jax.numpy as jnp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 from common import (busy_time, jaxpr_flops, kernel_class, model_flops, profile_markdown,  # noqa: E402
                     summarize_kernels)
+import bf16_agreement  # noqa: E402
+import numpy as np  # noqa: E402
 
 
 def test_matmul_conv_scan_cond_and_grad_counts():
@@ -80,3 +82,21 @@ def test_model_flops_count_the_direct_stem_and_leave_the_running_form_alone():
     assert model_flops(lambda: lambda p, x: stem(p, x), p, x) == direct
     assert vision.STEM_SPACE_TO_DEPTH is True
     assert jaxpr_flops(stem, p, x) == 2 * (2 * 8 * 8 * 8) * (4 * 4 * 16)   # what runs: 4x4 taps over 16 channels
+
+
+def test_bf16_agreement_report_judges_windows_after_the_first_and_adds_the_noise_floor():
+    steps = np.arange(1, 101, dtype=np.float64)
+    f32 = np.stack([steps, np.full(100, 1.0)], 1)
+    bf16 = f32.copy()
+    bf16[:10, 1] = 2.0                    # the first window is not judged: +100% there still passes
+    bf16[50:60, 1] = 1.04                 # +4% in window 6
+    floor = f32.copy()
+    floor[90:, 1] = 0.9                   # the other seed: -10% in the last window
+    runs = {"f32": f32, "bf16": bf16, "f32_seed1": floor}
+    text, verdict = bf16_agreement.report(runs, "tiny", 100, 2, floor_seed=1)
+    assert verdict == "pass" and "worst gap after the first window 4.00%" in text
+    assert "| 51-60 | 1.0000 | 1.0400 | +4.00% |" in text
+    assert "Noise floor, f32 at seed 1 against seed 0: worst gap after the first window 10.00%" in text
+    bf16[20:30, 1] = 0.94                 # -6% in window 3: over the 5% tolerance
+    text, verdict = bf16_agreement.report({"f32": f32, "bf16": bf16}, "tiny", 100, 2)
+    assert verdict == "fail" and "6.00%" in text and "Noise floor" not in text
