@@ -314,8 +314,8 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
 
 def budget_warning(cfg: TrainConfig, step: int, steps_per_s: float, seconds_left: float) -> str | None:
     """What `fit` prints once when, at the measured rate, `cfg.max_minutes` runs out before `cfg.steps`: the
-    cosine schedule would be cut short (the learning rate still high at the stop), which costs more than
-    a shorter schedule that finishes. None when the budget suffices (or there is none)."""
+    cosine schedule would be cut short, with the learning rate still above zero at the stop. None when the
+    budget suffices (or there is none)."""
     if cfg.max_minutes <= 0 or steps_per_s <= 0:
         return None
     end = step + int(steps_per_s * max(seconds_left, 0.0))
@@ -323,7 +323,7 @@ def budget_warning(cfg: TrainConfig, step: int, steps_per_s: float, seconds_left
         return None
     return (f"at {steps_per_s:.1f} steps/s the {cfg.max_minutes:g}-minute budget ends near step {end} of {cfg.steps} "
             f"({100 * end / cfg.steps:.0f}% of the schedule; learning rate {_lr(cfg, end):.2e} there, against "
-            f"{cfg.lr:.2e} at the peak). To finish the schedule in the budget, pass --steps {end} or less")
+            f"{cfg.lr:.2e} at the peak). To finish the schedule in the budget, set --steps (TrainConfig.steps) to {end} or less")
 
 
 def _lr(cfg: TrainConfig, step: int) -> float:

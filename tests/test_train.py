@@ -205,7 +205,7 @@ def test_cli_writes_checkpoint_metrics_and_curve(data_dir, tmp_path):
 def test_budget_warning_names_where_the_schedule_would_stop():
     cfg = train_lib.TrainConfig(steps=1000, warmup_steps=10, lr=3e-4, max_minutes=1.0)
     msg = train_lib.budget_warning(cfg, step=100, steps_per_s=5.0, seconds_left=60.0)
-    assert "step 400 of 1000" in msg and "40% of the schedule" in msg and "--steps 400" in msg
+    assert "step 400 of 1000" in msg and "40% of the schedule" in msg and "to 400 or less" in msg
     assert f"{train_lib._lr(cfg, 400):.2e}" in msg
     assert train_lib.budget_warning(cfg, step=100, steps_per_s=20.0, seconds_left=60.0) is None  # it finishes
     no_budget = train_lib.TrainConfig(steps=1000, max_minutes=0.0)
