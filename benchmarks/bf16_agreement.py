@@ -45,6 +45,11 @@ def compare(f32: np.ndarray, bf16: np.ndarray, windows: int = 10) -> list[dict]:
     return out
 
 
+def _rows(table: list[dict]) -> list[str]:
+    """Markdown rows of a `compare` table (its "f32" column is the baseline run, "bf16" the other)."""
+    return [f"| {r['steps']} | {r['f32']:.4f} | {r['bf16']:.4f} | {100 * r['gap']:+.2f}% |" for r in table]
+
+
 def report(runs: dict, preset: str, steps: int, batch: int, floor_seed: int | None = None) -> tuple[str, str]:
     """The markdown report and the verdict ("pass"/"fail") from the runs' (step, loss) arrays."""
     table = compare(runs["f32"], runs["bf16"])
@@ -54,14 +59,14 @@ def report(runs: dict, preset: str, steps: int, batch: int, floor_seed: int | No
     lines = [f"`{preset}`, {steps} steps, batch {batch}, seed 0; windows of {steps // 10} steps; "
              f"worst gap after the first window {100 * worst:.2f}% (tolerance {100 * TOLERANCE:.0f}%): **{verdict}**",
              "", "| steps | f32 loss | bf16 loss | gap |", "| --- | --- | --- | --- |"]
-    lines += [f"| {r['steps']} | {r['f32']:.4f} | {r['bf16']:.4f} | {100 * r['gap']:+.2f}% |" for r in table]
+    lines += _rows(table)
     if floor_seed is not None:
         floor = compare(runs["f32"], runs[f"f32_seed{floor_seed}"])
         worst_floor = max(abs(r["gap"]) for r in floor[1:])
         lines += ["", f"Noise floor, f32 at seed {floor_seed} against seed 0: worst gap after the first window "
                   f"{100 * worst_floor:.2f}%", "", f"| steps | f32 seed 0 | f32 seed {floor_seed} | gap |",
                   "| --- | --- | --- | --- |"]
-        lines += [f"| {r['steps']} | {r['f32']:.4f} | {r['bf16']:.4f} | {100 * r['gap']:+.2f}% |" for r in floor]
+        lines += _rows(floor)
     return "\n".join(lines) + "\n", verdict
 
 

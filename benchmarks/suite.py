@@ -8,8 +8,9 @@ what finished), DIR/results.json and one log per case under DIR/logs/. See bench
 cases share the card without sharing timed regions. Cases:
   train    ditjax dit_release bf16/f32 at batch 150 (3 x 224x224), dit_paper bf16, the 128x128 config the
            issue-6 runs train (the step alone, and train.py's whole loop on synthetic episodes, with the
-           host-to-device copy in the data thread or in the loop's), the reference (its own code) under bf16 autocast with and without
-           torch.compile, and the step split into its parts (ResNets only, transformer only).
+           host-to-device copy in the data thread or in the loop's), the reference (its own code) under bf16
+           autocast with and without torch.compile, and the step split into its parts (ResNets only,
+           transformer only).
   latency  policy.sample at batch 1 (bf16) for each sampling variant (plain loop / modulation plan (default) /
            plan + unrolled steps / plan + vmapped camera tokenizers), batch 64 bf16 and f32, and the
            reference's get_actions.
@@ -159,16 +160,19 @@ def setup_train_ours(spec):
     return timed
 
 
-def _synthetic_episodes(folder: Path, episodes: int, size: int, cameras, steps: int = 400, dim: int = 14):
-    """ALOHA-shaped episodes of random pixels and actions (only the shapes matter for timing)."""
-    from ditjax.data import Episode, write_episode
+def _synthetic_episodes(folder: Path, episodes: int, size: int, steps: int = 400):
+    """ALOHA-shaped episodes (RELEASE's cameras and dimensions) of random pixels and actions: only the shapes
+    matter for timing."""
+    from ditjax.data import Episode, episode_path, write_episode
     rng = np.random.default_rng(0)
     for e in range(episodes):
-        ep = Episode(images={c: rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8) for c in cameras},
-                     proprio=rng.normal(size=(steps, dim)).astype(np.float32),
-                     actions=rng.normal(size=(steps, dim)).astype(np.float32), task="aloha_insertion",
-                     instruction="insert the peg into the socket", fps=50.0, robot="aloha", success=1.0)
-        write_episode(folder / f"episode_{e:06d}.mcap", ep)
+        ep = Episode(images={c: rng.integers(0, 255, (steps, size, size, 3), dtype=np.uint8)
+                             for c in RELEASE["cameras"]},
+                     proprio=rng.normal(size=(steps, RELEASE["proprio_dim"])).astype(np.float32),
+                     actions=rng.normal(size=(steps, RELEASE["action_dim"])).astype(np.float32),
+                     task="aloha_insertion", instruction="insert the peg into the socket", fps=50.0, robot="aloha",
+                     success=1.0)
+        write_episode(episode_path(folder, e), ep)
 
 
 def setup_train_loop(spec):
@@ -183,10 +187,10 @@ def setup_train_loop(spec):
     import train as cli
     size, batch = spec["image"], spec["batch"]
     root = Path(tempfile.mkdtemp(prefix="ditjax_loop_"))
-    _synthetic_episodes(root / "data", spec.get("episodes", 12), size, RELEASE["cameras"])
-    every = spec.get("log_every", 25)
+    _synthetic_episodes(root / "data", spec.get("episodes", 12), size)
     args = ["--data", str(root / "data"), "--preset", spec["preset"], "--steps", "14000", "--batch-size",
-            str(batch), "--bf16", "--ema", "0.999", "--set", "warmup_steps=200", "--log-every", str(every),
+            str(batch), "--bf16", "--ema", "0.999", "--set", "warmup_steps=200",
+            "--log-every", str(spec.get("log_every", 25)),
             "--save-every", "0", "--no-progress", "--compile-cache", str(root / "xla")]
     real_fit = T.fit
 

@@ -26,9 +26,9 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from ditjax import checkpoint as ckpt_lib
 
 
-# Process-wide switch, read when `fit` starts: True (default) has the data thread copy each batch to the device
-# (and apply `batch_transform`), so the loop's thread only dispatches steps and reads metrics; False does both
-# in the loop's thread, as before the eighth session (kept for the A/B benchmark row).
+# Process-wide switch, read when `fit` starts: True (default) has the data thread copy each batch to the device,
+# so the loop's thread only dispatches steps and reads metrics; False copies in the loop's thread, as before the
+# eighth session (kept for the A/B benchmark row). `batch_transform` runs in the data thread either way.
 DEVICE_PUT_IN_THREAD = True
 
 
@@ -208,7 +208,7 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     evaluate: optional `(params, step) -> dict` called every `cfg.eval_every` steps.
     max_steps_this_run: stop (after saving) once this many steps ran in this call; used to test resume.
     batch_transform: optional host-side hook applied to each numpy batch before it is sharded (in the data
-        thread, unless DEVICE_PUT_IN_THREAD is off).
+        thread).
     Raises NonFiniteLossError (after saving the last good state) when the loss becomes NaN/Inf.
     """
     from ditjax.data.dataset import iterate
@@ -253,22 +253,16 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
         return host
 
     bar = _progress(start, cfg.steps, progress)
-    if DEVICE_PUT_IN_THREAD:  # the data thread samples, transforms and copies to the device
-        batches = iterate(dataset, cfg.batch_size, cfg.seed, start, prefetch=2, transform=batch_transform,
-                          sharding=NamedSharding(mesh, P("data")))
-    else:                     # the data thread samples; this thread transforms and copies
-        batches = iterate(dataset, cfg.batch_size, cfg.seed, start, prefetch=2)  # this process's rows
+    copy_in_thread = DEVICE_PUT_IN_THREAD
+    batches = iterate(dataset, cfg.batch_size, cfg.seed, start, prefetch=2, transform=batch_transform,  # this
+                      sharding=NamedSharding(mesh, P("data")) if copy_in_thread else None)  # process's rows
     pending, t_last, ran, windows = None, time.perf_counter(), 0, 0
     deadline = time.perf_counter() + 60 * cfg.max_minutes if cfg.max_minutes > 0 else float("inf")
     with _StopFlag() as stop:
         try:
             for step in range(start, cfg.steps):
                 batch = next(batches)
-                if not DEVICE_PUT_IN_THREAD:
-                    if batch_transform is not None:
-                        batch = batch_transform(batch)
-                    batch = shard_batch(batch, mesh)
-                state, metrics = train_step(state, batch)
+                state, metrics = train_step(state, batch if copy_in_thread else shard_batch(batch, mesh))
                 if pending is not None:
                     host = finish_step(*pending)
                     if (pending[0] + 1) % cfg.log_every == 0:
