@@ -161,6 +161,17 @@ def compute_dtype(cfg: PolicyConfig):
     return jnp.bfloat16 if cfg.compute_dtype == "bfloat16" else jnp.float32
 
 
+def inference_params(cfg: PolicyConfig, params):
+    """The params as `sample` computes with them: bf16 copies of every floating leaf under bf16 compute.
+
+    `sample` casts f32 master params itself on every call (one convert per leaf, about 460 for dit_release);
+    passing these instead does that once. The numbers are identical: the cast inside becomes a no-op.
+    Under f32 compute the params are returned as they are. Keep the f32 params for training and checkpoints.
+    """
+    dtype = compute_dtype(cfg)
+    return nn.cast_tree(params, dtype) if dtype != jnp.float32 else params
+
+
 # ----------------------------------------------------------------------------------------------- input checks
 
 def _batch_size(x, what: str) -> int:
@@ -327,7 +338,7 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
     dtype = compute_dtype(cfg)
 
     def _cast(params):
-        return nn.cast_tree(params, dtype) if dtype != jnp.float32 else params
+        return inference_params(cfg, params)
 
     def init(key):
         k_obs, k_net = jax.random.split(key)

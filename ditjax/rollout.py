@@ -25,6 +25,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from ditjax.data.normalize import normalize, unnormalize
+from ditjax.policy import PolicyConfig, inference_params
 
 ENSEMBLES = ("exp", "none")
 
@@ -104,6 +105,8 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
     if query_every > cfg.chunk:
         raise ValueError(f"query_every={query_every} exceeds the policy's chunk of {cfg.chunk} actions")
     steps = env.horizon if steps is None else steps
+    if isinstance(cfg, PolicyConfig):  # bf16 copies made once, not at every query inside the scan
+        params = inference_params(cfg, params)
     n = keys.shape[0]
     k_reset, k_pol = jax.vmap(lambda k: jax.random.split(k, 2))(keys).transpose(1, 0, 2)
     state0 = jax.vmap(env.reset)(k_reset)

@@ -199,6 +199,23 @@ def test_planned_unrolled_sampling_matches_the_plain_loop(tiny, compute_dtype):
     np.testing.assert_allclose(np.asarray(unrolled), np.asarray(plain), atol=tol)
 
 
+def test_inference_params_cast_once_give_the_same_actions(tiny):
+    """bf16 copies made once (`inference_params`) sample exactly what f32 master params cast per call sample."""
+    cfg = dataclasses.replace(tiny.cfg, compute_dtype="bfloat16")
+    pol = ditjax.make_policy(cfg)
+    params = _perturbed(tiny.params)
+    cast = policy_lib.inference_params(cfg, params)
+    assert {x.dtype for x in jax.tree_util.tree_leaves(cast)} == {jnp.dtype(jnp.bfloat16)}
+    assert jax.tree_util.tree_structure(cast) == jax.tree_util.tree_structure(params)
+    obs = {k: tiny.batch[k] for k in ("images", "proprio")}
+    fn = jax.jit(lambda p, o, k: pol.sample(p, o, k, steps=4))
+    key = jax.random.PRNGKey(3)
+    master, once = fn(params, obs, key), fn(cast, obs, key)
+    assert float(jnp.abs(master).max()) > 0.05
+    np.testing.assert_array_equal(np.asarray(once), np.asarray(master))
+    assert policy_lib.inference_params(tiny.cfg, params) is params  # f32 compute: nothing to cast
+
+
 def test_vmapped_camera_tokenizers_match_separate_ones():
     cfg = _cfg(cameras=("cam_a", "cam_b"))
     params = _perturbed(ditjax.make_policy(cfg).init(jax.random.PRNGKey(0)))
