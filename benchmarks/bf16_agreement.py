@@ -9,6 +9,8 @@ averaged over windows of 10% of the run. Without --data it uses train.py's built
 With --floor-seed N a third run, f32 at seed N (other batches, noise and initial weights), gives the
 run-to-run spread of the same window means: the noise floor against which the bf16 gap can be read. The
 verdict stays the bf16 gap against the 5% tolerance.
+A run whose folder already holds a finished metrics log (from an earlier, interrupted invocation with the
+same --out) is reused rather than trained again.
 Writes DIR/agreement.md (the window table and the verdict) and DIR/loss_f32_vs_bf16.png.
 """
 
@@ -87,6 +89,11 @@ def main(argv=None):
         plan.append((f"f32_seed{a.floor_seed}", a.floor_seed, []))
     for name, seed, extra in plan:
         run = a.out / name
+        done = losses(run) if (run / "metrics.jsonl").is_file() else np.zeros((0, 2))
+        if len(done) and done[:, 0].max() >= a.steps:  # finished in an earlier call: a killed call loses one run
+            print(f"{name}: reusing the finished run in {run}")
+            runs[name] = done
+            continue
         args = ["--preset", a.preset, "--steps", str(a.steps), "--batch-size", str(a.batch), "--out", str(run),
                 "--log-every", "1", "--save-every", str(a.steps), "--no-progress", "--seed", str(seed)] + extra
         if a.data:

@@ -131,7 +131,8 @@ def setup_train_ours(spec):
     cfg = ditjax.PolicyConfig.preset(spec["preset"], **over)
     policy = ditjax.make_policy(cfg)
     batch = spec["batch"]
-    tcfg = T.TrainConfig(steps=100_000, batch_size=batch, augment=spec.get("augment", False))
+    tcfg = T.TrainConfig(steps=100_000, batch_size=batch, augment=spec.get("augment", False),
+                         ema=spec.get("ema", 0.0), flat_optimizer=spec.get("flat_opt", False))
     state = T.init_state(policy, tcfg, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     data = jax.device_put({
@@ -192,6 +193,8 @@ def setup_train_loop(spec):
             str(batch), "--bf16", "--ema", "0.999", "--set", "warmup_steps=200",
             "--log-every", str(spec.get("log_every", 25)),
             "--save-every", "0", "--no-progress", "--compile-cache", str(root / "xla")]
+    if spec.get("flat_opt"):
+        args += ["--set", "flat_optimizer=true"]
     real_fit = T.fit
 
     def run(out: Path, n: int):
@@ -323,6 +326,8 @@ def setup_latency_ours(spec):
                                      compute_dtype="bfloat16" if dtype == "bf16" else "float32")
     policy = ditjax.make_policy(cfg)
     params = jax.jit(policy.init)(jax.random.PRNGKey(0))
+    if spec.get("precast"):  # bf16 copies made once, as a deployed policy (and ditjax.rollout) would hold them
+        params = jax.jit(lambda p: ditjax.policy.inference_params(cfg, p))(params)
     a = cfg.action_dim
     stats = NormStats(mean=jnp.zeros(a), std=jnp.ones(a), min=-2 * jnp.ones(a), max=2 * jnp.ones(a))
     rng = np.random.default_rng(0)
@@ -543,7 +548,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
     lat_b1 = {c.name: c for c in [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False),
                                   lat("lat_b1_default", 1, "bf16", "plan (default)", profile=20),
                                   lat("lat_b1_unroll", 1, "bf16", "plan + unroll", unroll=True),
-                                  lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True)]}
+                                  lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True),
+                                  lat("lat_b1_precast", 1, "bf16", "plan, params cast to bf16 once (inference_params)",
+                                      precast=True, profile=20)]}
     if "train" in groups:
         first += [train_main]
         if ref:
@@ -557,12 +564,22 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                         mem=0.26)]  # torch is not capped: these shares book its peaks (H100: 11.6, 17.7, 19.5 GiB)
         small = dict(preset=pre, batch=sc["small_batch"], image=sc["small_image"])
         first += [C("train_ours_small", me, dict(kind="train_ours", dtype="bf16", augment=True, profile=5,
-                                                 label=" (step alone, augmented)", **small), mem=0.1),
+                                                 label=" (step alone, augmented)", **small), mem=0.14),
                   # the same shape through train.py's loop, with the copy in the data thread (default) and not
-                  C("train_loop_small", me, dict(kind="train_loop", label=" (train.py loop)", **small), mem=0.17),
+                  C("train_loop_small", me, dict(kind="train_loop", label=" (train.py loop)", **small), mem=0.14),
                   C("train_loop_small_main_put", me, dict(kind="train_loop", put_in_thread=False,
                                                           label=" (train.py loop, copy in the loop's thread)",
-                                                          **small), mem=0.17),
+                                                          **small), mem=0.14),
+                  # flat AdamW moments (TrainConfig.flat_optimizer): the step with EMA as the loop runs it, and
+                  # the loop itself; the per-leaf step with EMA beside them
+                  C("train_ours_small_ema", me, dict(kind="train_ours", dtype="bf16", augment=True, ema=0.999,
+                                                     label=" (step alone, augmented, EMA)", **small), mem=0.14),
+                  C("train_ours_small_flat", me, dict(kind="train_ours", dtype="bf16", augment=True, ema=0.999,
+                                                      flat_opt=True, profile=5,
+                                                      label=" (step alone, augmented, EMA, flat AdamW)", **small),
+                    mem=0.14),
+                  C("train_loop_small_flat", me, dict(kind="train_loop", flat_opt=True,
+                                                      label=" (train.py loop, flat AdamW)", **small), mem=0.14),
                   C("train_ours_paper_bf16", me, dict(kind="train_ours", preset=sc["paper"], dtype="bf16",
                                                       batch=sc["batch"], image=img), mem=0.2)]
         extras += [C("train_ours_f32", me, dict(kind="train_ours", preset=pre, dtype="f32", batch=sc["batch"],
@@ -590,14 +607,19 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_autodiff_pool", " (nine-slice max pool, autodiff backward)",
                              pool="nine_slice_autodiff"),
                   train_bf16("train_bf16_interior_pad_pool", " (max pool backward as interior-padded copies)",
-                             pool="interior_pad_backward")]
+                             pool="interior_pad_backward"),
+                  train_bf16("train_bf16_flat_opt", " (flat AdamW moments)", flat_opt=True, profile=5)]
         graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
                                "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
         first += [lat_b1["lat_b1_default"], lat_b1["lat_b1_plain"], lat_b1["lat_b1_unroll"], lat_b1["lat_b1_vmapcams"],
+                  lat_b1["lat_b1_precast"],
                   lat("lat_b1_graphs", 1, "bf16", "plan, command buffers incl. WHILE", env=graphs),
                   lat("lat_b1_unroll_vmap_graphs", 1, "bf16",
                       "plan + unroll + vmapped cameras, command buffers incl. WHILE",
-                      env=graphs, unroll=True, vmap_cameras=True)]
+                      env=graphs, unroll=True, vmap_cameras=True),
+                  lat("lat_b1_precast_unroll_graphs", 1, "bf16",
+                      "plan + params cast once + unroll, command buffers incl. WHILE",
+                      env=graphs, unroll=True, precast=True, profile=20)]
     if "rollout" in groups:
         def mode(label, worlds, **kw):
             return dict(label=label, task=task, worlds=worlds, steps=roll_steps, image=img, preset=pre, **kw)

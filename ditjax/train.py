@@ -53,6 +53,7 @@ class TrainConfig:
     eval_episodes: int = 16
     keep_checkpoints: int = 2
     max_minutes: float = 0.0        # stop (after saving) once this much wall time has passed; 0: no limit
+    flat_optimizer: bool = False    # AdamW moments as two flat vectors (see `flat_adamw_update`); same numbers
 
 
 @jax.tree_util.register_dataclass
@@ -68,13 +69,69 @@ class NonFiniteLossError(FloatingPointError):
     """The loss or gradients became NaN/Inf; the last good state was saved."""
 
 
-def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    """AdamW with linear warm-up then cosine decay to 0 (diffusers' get_cosine_schedule_with_warmup)."""
+def learning_rate_schedule(cfg: TrainConfig) -> optax.Schedule:
+    """Linear warm-up then cosine decay to 0 (diffusers' get_cosine_schedule_with_warmup), by update count."""
     warmup = max(min(cfg.warmup_steps, cfg.steps - 1), 1)
-    schedule = optax.warmup_cosine_decay_schedule(0.0, cfg.lr, warmup, max(cfg.steps, warmup + 1), 0.0)
+    return optax.warmup_cosine_decay_schedule(0.0, cfg.lr, warmup, max(cfg.steps, warmup + 1), 0.0)
+
+
+def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
+    """AdamW with linear warm-up then cosine decay to 0, after global-norm clipping (the per-leaf form)."""
     chain = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
-    chain.append(optax.adamw(schedule, b1=cfg.b1, b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay))
+    chain.append(optax.adamw(learning_rate_schedule(cfg), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
+                             weight_decay=cfg.weight_decay))
     return optax.chain(*chain)
+
+
+# ---------------------------------------------------------------------------------- flat optimiser state
+#
+# optax updates each of dit_release's ~460 parameter leaves on its own, and the global norm (taken twice: for
+# the metric and for clipping) is one reduction per leaf. On the GPU that is some 2,000 kernels of the 3,300 in
+# a training step at the issue-6 shape (eighth-session H100 profile: 1,249 reduction launches, 2,080 kernels
+# under 5 us). With `TrainConfig.flat_optimizer` the gradients are concatenated once, the norm, clipping and
+# both moments are computed on one vector, and each leaf then takes its slice of the update in one fused
+# elementwise pass (with the EMA). Params and EMA stay pytrees, so checkpoints keep their params layout; the
+# optimiser state is {"count", "mu", "nu"} with flat moments, which a per-leaf run cannot resume from.
+
+def ravel(tree) -> jax.Array:
+    """Every leaf of `tree`, flattened and concatenated in `tree_leaves` order, as one float32 vector."""
+    return jnp.concatenate([jnp.ravel(x).astype(jnp.float32) for x in jax.tree_util.tree_leaves(tree)])
+
+
+def unravel_like(tree, flat: jax.Array):
+    """`ravel`'s inverse: slices of `flat` shaped (and typed) as the leaves of `tree`."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    total = sum(x.size for x in leaves)
+    if flat.shape != (total,):
+        raise ValueError(f"unravel_like: the vector has {flat.size} values, the tree {total}")
+    out, offset = [], 0
+    for x in leaves:
+        out.append(flat[offset:offset + x.size].reshape(x.shape).astype(x.dtype))
+        offset += x.size
+    return jax.tree_util.tree_unflatten(treedef, out)
+
+
+def flat_adamw_init(params) -> dict:
+    n = sum(x.size for x in jax.tree_util.tree_leaves(params))
+    return {"count": jnp.zeros((), jnp.int32), "mu": jnp.zeros((n,), jnp.float32), "nu": jnp.zeros((n,), jnp.float32)}
+
+
+def flat_adamw_update(cfg: TrainConfig, grads, opt_state: dict, params):
+    """One step of `make_optimizer(cfg)`'s maths (clip, Adam, decoupled weight decay, scheduled learning rate)
+    on flat moments. Returns (new params tree, new optimiser state, pre-clip global gradient norm)."""
+    g = ravel(grads)
+    norm = jnp.sqrt(jnp.sum(g * g))
+    if cfg.grad_clip > 0:  # optax.clip_by_global_norm: g / |g| * max_norm when |g| >= max_norm
+        g = jnp.where(norm < cfg.grad_clip, g, g / norm * cfg.grad_clip)
+    count = opt_state["count"]
+    mu = cfg.b1 * opt_state["mu"] + (1 - cfg.b1) * g
+    nu = cfg.b2 * opt_state["nu"] + (1 - cfg.b2) * g * g
+    t = (count + 1).astype(jnp.float32)
+    direction = (mu / (1 - cfg.b1 ** t)) / (jnp.sqrt(nu / (1 - cfg.b2 ** t)) + cfg.eps)
+    lr = learning_rate_schedule(cfg)(count)
+    params = jax.tree_util.tree_map(lambda p, d: p - lr * (d + cfg.weight_decay * p), params,
+                                    unravel_like(params, direction))
+    return params, {"count": optax.safe_increment(count), "mu": mu, "nu": nu}, norm
 
 
 def init_state(policy, cfg: TrainConfig, key) -> TrainState:
@@ -82,8 +139,8 @@ def init_state(policy, cfg: TrainConfig, key) -> TrainState:
     def build(key):
         params = policy.init(key)
         ema = jax.tree_util.tree_map(jnp.copy, params) if cfg.ema > 0 else None
-        return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=make_optimizer(cfg).init(params),
-                          ema=ema)
+        opt_state = flat_adamw_init(params) if cfg.flat_optimizer else make_optimizer(cfg).init(params)
+        return TrainState(step=jnp.zeros((), jnp.int32), params=params, opt_state=opt_state, ema=ema)
     return jax.jit(build)(key)
 
 
@@ -109,10 +166,13 @@ def make_train_step(policy, cfg: TrainConfig, key) -> Callable:
             return policy.loss(params, batch, k_loss, train=True)
 
         (loss, metrics), grads = jax.value_and_grad(loss_fn, has_aux=True)(state.params)
-        grad_norm = optax.tree_utils.tree_norm(grads)  # global L2 norm (optax.global_norm is deprecated)
+        if cfg.flat_optimizer:
+            params, opt_state, grad_norm = flat_adamw_update(cfg, grads, state.opt_state, state.params)
+        else:
+            grad_norm = optax.tree_utils.tree_norm(grads)  # global L2 norm (optax.global_norm is deprecated)
+            updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
+            params = optax.apply_updates(state.params, updates)
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
-        updates, opt_state = optimizer.update(grads, state.opt_state, state.params)
-        params = optax.apply_updates(state.params, updates)
         ema = state.ema
         if ema is not None:
             ema = jax.tree_util.tree_map(lambda e, p: cfg.ema * e + (1 - cfg.ema) * p, ema, params)

@@ -100,3 +100,28 @@ def test_bf16_agreement_report_judges_windows_after_the_first_and_adds_the_noise
     bf16[20:30, 1] = 0.94                 # -6% in window 3: over the 5% tolerance
     text, verdict = bf16_agreement.report({"f32": f32, "bf16": bf16}, "tiny", 100, 2)
     assert verdict == "fail" and "6.00%" in text and "Noise floor" not in text
+
+
+def test_bf16_agreement_reuses_finished_runs_and_trains_only_the_rest(tmp_path, monkeypatch):
+    """A call killed after two of its three runs loses only the third: a rerun reads the finished logs."""
+    import json
+    import train
+    for name, loss in (("f32", 1.0), ("bf16", 1.01)):
+        (tmp_path / name).mkdir()
+        rows = [json.dumps({"step": s, "loss": loss}) for s in range(1, 21)]
+        (tmp_path / name / "metrics.jsonl").write_text("\n".join(rows) + "\n")
+    (tmp_path / "f32_seed1").mkdir()   # unfinished: 5 of 20 steps
+    (tmp_path / "f32_seed1" / "metrics.jsonl").write_text(
+        "\n".join(json.dumps({"step": s, "loss": 2.0}) for s in range(1, 6)) + "\n")
+    trained = []
+
+    def fake_main(args):
+        out = Path(args[args.index("--out") + 1])
+        trained.append(out.name)
+        (out / "metrics.jsonl").write_text("\n".join(json.dumps({"step": s, "loss": 1.02}) for s in range(1, 21)))
+        return 0
+    monkeypatch.setattr(train, "main", fake_main)
+    assert bf16_agreement.main(["--steps", "20", "--out", str(tmp_path), "--floor-seed", "1"]) == 0
+    assert trained == ["f32_seed1"]
+    text = (tmp_path / "agreement.md").read_text()
+    assert "+1.00%" in text and "Noise floor" in text

@@ -11,6 +11,7 @@ from pathlib import Path
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 import pytest
 
 import ditjax
@@ -218,3 +219,63 @@ def test_fit_warns_once_when_the_time_budget_cuts_the_schedule(policy, dataset, 
                           tmp_path / "budget", meta={}, progress=False, max_steps_this_run=4)
     out = capsys.readouterr().out
     assert out.count("warning: at ") == 1 and "of 10000000" in out and int(state.step) == 4
+
+
+# ----------------------------------------------------------------------------------------- flat optimiser
+
+def _toy_params(seed=0):
+    k = jax.random.split(jax.random.PRNGKey(seed), 3)
+    return {"conv": {"w": jax.random.normal(k[0], (3, 3, 2, 4))}, "dense": {"b": jnp.zeros((5,)),
+            "w": jax.random.normal(k[1], (4, 5))}, "scale": jax.random.normal(k[2], ())}
+
+
+def test_ravel_and_unravel_are_inverse():
+    params = _toy_params()
+    flat = train_lib.ravel(params)
+    assert flat.shape == (3 * 3 * 2 * 4 + 5 + 20 + 1,) and flat.dtype == jnp.float32
+    assert leaves_equal(train_lib.unravel_like(params, flat), params)
+    with pytest.raises(ValueError, match="the vector has 3 values"):
+        train_lib.unravel_like(params, jnp.zeros(3))
+
+
+@pytest.mark.parametrize("grad_scale", [0.01, 50.0])  # global norm below / above the clip of 1.0
+def test_flat_adamw_matches_the_optax_chain(grad_scale):
+    """Clip, Adam, decoupled weight decay and the warm-up + cosine schedule on flat moments give optax's
+    per-leaf numbers, through warm-up and decay."""
+    cfg = train_lib.TrainConfig(steps=8, warmup_steps=3, lr=1e-2, weight_decay=0.1, grad_clip=1.0)
+    opt = train_lib.make_optimizer(cfg)
+    ref_p = flat_p = _toy_params()
+    ref_s, flat_s = opt.init(ref_p), train_lib.flat_adamw_init(flat_p)
+
+    @jax.jit
+    def both(ref_p, ref_s, flat_p, flat_s, grads):
+        updates, ref_s = opt.update(grads, ref_s, ref_p)
+        flat_p, flat_s, norm = train_lib.flat_adamw_update(cfg, grads, flat_s, flat_p)
+        return optax.apply_updates(ref_p, updates), ref_s, flat_p, flat_s, norm
+
+    for i in range(6):
+        grads = jax.tree_util.tree_map(lambda x: grad_scale * x, _toy_params(seed=10 + i))
+        ref_p, ref_s, flat_p, flat_s, norm = both(ref_p, ref_s, flat_p, flat_s, grads)
+        np.testing.assert_allclose(float(norm), float(optax.tree_utils.tree_norm(grads)), rtol=1e-6)
+        for a, b in zip(jax.tree_util.tree_leaves(flat_p), jax.tree_util.tree_leaves(ref_p)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=2e-5, atol=1e-6)
+    adam = ref_s[-1][0]  # chain(clip, adamw): adamw's first element is scale_by_adam's state
+    np.testing.assert_allclose(np.asarray(flat_s["mu"]), np.asarray(train_lib.ravel(adam.mu)), rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(np.asarray(flat_s["nu"]), np.asarray(train_lib.ravel(adam.nu)), rtol=1e-5, atol=1e-12)
+    assert int(flat_s["count"]) == int(adam.count) == 6
+    assert not leaves_equal(flat_p, _toy_params())  # the steps moved the params
+
+
+def test_flat_optimizer_trains_and_its_checkpoint_round_trips(policy, dataset, tmp_path):
+    """A fit with flat moments and EMA runs, checkpoints its flat state and resumes from it; a per-leaf
+    template cannot read that state and says so."""
+    cfg = tcfg(flat_optimizer=True, ema=0.9, steps=4, save_every=0)
+    state = train_lib.fit(policy, dataset, cfg, tmp_path / "flat", meta={}, progress=False)
+    assert set(state.opt_state) == {"count", "mu", "nu"} and int(state.opt_state["count"]) == 4
+    fresh = train_lib.init_state(policy, cfg, jax.random.PRNGKey(0))
+    assert not leaves_equal(state.params, fresh.params) and not leaves_equal(state.ema, state.params)
+    restored, meta = train_lib.restore_state(tmp_path / "flat", fresh)
+    assert meta["step"] == 4 and leaves_equal(restored.opt_state, state.opt_state)
+    assert leaves_equal(restored.params, state.params) and leaves_equal(restored.ema, state.ema)
+    with pytest.raises(ckpt_lib.CheckpointError, match="missing"):
+        train_lib.restore_state(tmp_path / "flat", train_lib.init_state(policy, tcfg(ema=0.9), jax.random.PRNGKey(0)))
