@@ -226,7 +226,16 @@ def save_state(run_dir, state: TrainState, meta: dict, keep: int = 2) -> Path:
 
 
 def restore_state(run_dir, template: TrainState) -> tuple[TrainState, dict]:
-    trees, meta = ckpt_lib.load(run_dir, state_templates(template))
+    try:
+        trees, meta = ckpt_lib.load(run_dir, state_templates(template))
+    except ckpt_lib.CheckpointError as err:
+        if "opt_state" not in str(err):
+            raise
+        flat = isinstance(template.opt_state, dict) and set(template.opt_state) == {"count", "mu", "nu"}
+        raise ckpt_lib.CheckpointError(
+            f"{err}. The optimiser state does not match: this run uses "
+            f"{'flat' if flat else 'per-leaf'} AdamW moments (TrainConfig.flat_optimizer={flat}); resume with "
+            f"the setting of the run that wrote the checkpoint") from err
     state = TrainState(step=jnp.asarray(meta["step"], jnp.int32), params=trees["params"],
                        opt_state=trees["opt_state"], ema=trees.get("ema"))
     return state, meta

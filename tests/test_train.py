@@ -131,7 +131,7 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
         ckpt_lib.save(tmp_path, 2, tree, {"x": 2})
     assert ckpt_lib.load_meta(tmp_path)["step"] == 1  # the previous checkpoint is intact and still latest
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]
-    with pytest.raises(ckpt_lib.CheckpointError, match="missing"):
+    with pytest.raises(ckpt_lib.CheckpointError, match="missing.*flat_optimizer=False"):
         ckpt_lib.load(tmp_path, {"params": {"a": np.zeros(3, np.float32), "c": np.zeros(1, np.float32)}})
     with pytest.raises(ckpt_lib.CheckpointError, match="shape"):
         ckpt_lib.load(tmp_path, {"params": {"a": np.zeros(4, np.float32), "b": [np.ones((2, 2), np.float32)]}})
@@ -277,5 +277,5 @@ def test_flat_optimizer_trains_and_its_checkpoint_round_trips(policy, dataset, t
     restored, meta = train_lib.restore_state(tmp_path / "flat", fresh)
     assert meta["step"] == 4 and leaves_equal(restored.opt_state, state.opt_state)
     assert leaves_equal(restored.params, state.params) and leaves_equal(restored.ema, state.ema)
-    with pytest.raises(ckpt_lib.CheckpointError, match="missing"):
+    with pytest.raises(ckpt_lib.CheckpointError, match="missing.*flat_optimizer=False"):
         train_lib.restore_state(tmp_path / "flat", train_lib.init_state(policy, tcfg(ema=0.9), jax.random.PRNGKey(0)))
