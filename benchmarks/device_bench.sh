@@ -4,7 +4,7 @@
 #   (default: all but suite; `suite` runs benchmarks/suite.py, every train/latency/rollout case compiled in
 #   parallel waves, which fits a 10-minute call where the one-by-one steps do not; `franka` runs the Franka
 #   experts' 200-seed MJX test, about 150 s on one GPU)
-# Expects carried wheels in .whl/ (mujoco, mujoco-mjx, mcap, optax, ... for Python 3.12) and, for the
+# Expects carried wheels in .whl/ (`bash benchmarks/fetch_device_wheels.sh` downloads them for Python 3.12) and, for the
 # reference rows, a dit-policy checkout in .ref/dit-policy (never committed).
 set -uo pipefail
 OUT=${OUT:-/tmp/ditjax_bench}
