@@ -279,3 +279,16 @@ def test_flat_optimizer_trains_and_its_checkpoint_round_trips(policy, dataset, t
     assert leaves_equal(restored.params, state.params) and leaves_equal(restored.ema, state.ema)
     with pytest.raises(ckpt_lib.CheckpointError, match="missing.*flat_optimizer=False"):
         train_lib.restore_state(tmp_path / "flat", train_lib.init_state(policy, tcfg(ema=0.9), jax.random.PRNGKey(0)))
+
+
+def test_flat_adamw_takes_one_norm_over_one_vector():
+    """The point of the flat form: one concatenation and one reduction, however many leaves the params have
+    (the per-leaf chain takes a reduction per leaf, twice)."""
+    cfg = train_lib.TrainConfig(steps=8, warmup_steps=3)
+    params = _toy_params()
+    jaxpr = jax.make_jaxpr(lambda g, s, p: train_lib.flat_adamw_update(cfg, g, s, p))(
+        params, train_lib.flat_adamw_init(params), params)
+    prims = [e.primitive.name for e in jaxpr.jaxpr.eqns]
+    assert prims.count("reduce_sum") == 1 and prims.count("concatenate") == 1
+    per_leaf = jax.make_jaxpr(lambda g: optax.tree_utils.tree_norm(g))(params)
+    assert [e.primitive.name for e in per_leaf.jaxpr.eqns].count("reduce_sum") == len(jax.tree_util.tree_leaves(params))
