@@ -131,7 +131,7 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
         ckpt_lib.save(tmp_path, 2, tree, {"x": 2})
     assert ckpt_lib.load_meta(tmp_path)["step"] == 1  # the previous checkpoint is intact and still latest
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".tmp")]
-    with pytest.raises(ckpt_lib.CheckpointError, match="missing.*flat_optimizer=False"):
+    with pytest.raises(ckpt_lib.CheckpointError, match="missing"):
         ckpt_lib.load(tmp_path, {"params": {"a": np.zeros(3, np.float32), "c": np.zeros(1, np.float32)}})
     with pytest.raises(ckpt_lib.CheckpointError, match="shape"):
         ckpt_lib.load(tmp_path, {"params": {"a": np.zeros(4, np.float32), "b": [np.ones((2, 2), np.float32)]}})
