@@ -87,7 +87,7 @@ def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
 #
 # optax updates each of dit_release's ~460 parameter leaves on its own, and the global norm (taken twice: for
 # the metric and for clipping) is one reduction per leaf. On the GPU that is some 2,000 kernels of the 3,300 in
-# a training step at the issue-6 shape (eighth-session H100 profile: 1,249 reduction launches, 2,080 kernels
+# a training step at the issue-6 shape (ninth-session H100 profile: 1,249 reduction launches, 2,080 kernels
 # under 5 us). With `TrainConfig.flat_optimizer` the gradients are concatenated once, the norm, clipping and
 # both moments are computed on one vector, and each leaf then takes its slice of the update in one fused
 # elementwise pass (with the EMA). Params and EMA stay pytrees, so checkpoints keep their params layout; the
