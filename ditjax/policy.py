@@ -337,9 +337,6 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
     schedule = diffusion.cosine_schedule(cfg.train_timesteps)
     dtype = compute_dtype(cfg)
 
-    def _cast(params):
-        return inference_params(cfg, params)
-
     def init(key):
         k_obs, k_net = jax.random.split(key)
         return {**obs_encoder_init(k_obs, cfg), "noise_net": dit.init(k_net, cfg, n_tokens)}
@@ -354,7 +351,7 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
         t = jax.random.randint(k_t, (n,), 0, cfg.train_timesteps)
         noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
         noisy = diffusion.q_sample(schedule, actions, t, noise)
-        p = _cast(params)
+        p = inference_params(cfg, params)
         tokens = obs_encoder_apply(p, cfg, batch, key=k_obs, train=train, dtype=dtype)
         enc = dit.encode(p["noise_net"], tokens, cfg, key=k_enc, train=train)
         eps = dit.decode(p["noise_net"], noisy, t, enc, cfg, key=k_dec, train=train).astype(jnp.float32)
@@ -380,7 +377,7 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
         vmap_cameras = (n == 1) if vmap_cameras is None else bool(vmap_cameras)
         steps = cfg.sample_steps if steps is None else int(steps)
         k_noise, k_steps = jax.random.split(key)
-        p = _cast(params)
+        p = inference_params(cfg, params)
         net = p["noise_net"]
         enc = dit.encode(net, obs_encoder_apply(p, cfg, obs, dtype=dtype, vmap_cameras=vmap_cameras), cfg)
         x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)

@@ -116,7 +116,7 @@ def init(key, cfg) -> nn.Params:
 def apply(params, cfg, obs, *, key=None, train: bool = False):
     """Predicted action chunk [B, chunk, A] (float32) for an obs dict."""
     dtype = policy.compute_dtype(cfg)
-    p = nn.cast_tree(params, dtype) if dtype != jnp.float32 else params
+    p = policy.inference_params(cfg, params)
     k_prop, k_enc, k_dec = split_keys(key, 3)
     cams = obs_lib.camera_tokens(p["tokenizers"], cfg, obs, dtype)
     tokens = [nn.dense(p["input_proj"], jnp.concatenate(cams, axis=1))]

@@ -163,9 +163,6 @@ def make(cfg) -> Policy:
     schedule = diffusion.cosine_schedule(cfg.train_timesteps)
     dtype = policy.compute_dtype(cfg)
 
-    def _cast(params):
-        return nn.cast_tree(params, dtype) if dtype != jnp.float32 else params
-
     def loss_fn(params, batch, key, *, train: bool = True):
         mask = obs_lib.check_batch(cfg, batch)
         k_t, k_noise, k_obs, k_net = jax.random.split(key, 4)
@@ -175,7 +172,7 @@ def make(cfg) -> Policy:
         t = jax.random.randint(k_t, (actions.shape[0],), 0, cfg.train_timesteps)
         noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
         x_t = diffusion.q_sample(schedule, actions, t, noise)
-        p = _cast(params)
+        p = policy.inference_params(cfg, params)
         obs_tokens = encode(p, cfg, batch, dtype, key=k_obs, train=train)
         eps = denoise(p, cfg, x_t, t, obs_tokens, key=k_net, train=train)
         loss = diffusion.masked_mse(eps, noise, mask)
@@ -184,7 +181,7 @@ def make(cfg) -> Policy:
     def sample_fn(params, obs, key, *, steps=None):
         n = policy.check_obs(cfg, obs, "obs")
         steps = cfg.sample_steps if steps is None else int(steps)
-        p = _cast(params)
+        p = policy.inference_params(cfg, params)
         obs_tokens = encode(p, cfg, obs, dtype)  # once per call; only the time token changes per step
         k_noise, k_steps = jax.random.split(key)
         x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)

@@ -225,9 +225,6 @@ def make(cfg) -> Policy:
     schedule = diffusion.cosine_schedule(cfg.train_timesteps)
     dtype = policy.compute_dtype(cfg)
 
-    def _cast(params):
-        return nn.cast_tree(params, dtype) if dtype != jnp.float32 else params
-
     def loss_fn(params, batch, key, *, train: bool = True):
         mask = obs_lib.check_batch(cfg, batch)
         k_t, k_noise, k_prop = jax.random.split(key, 3)
@@ -237,7 +234,7 @@ def make(cfg) -> Policy:
         t = jax.random.randint(k_t, (actions.shape[0],), 0, cfg.train_timesteps)
         noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
         x_t = diffusion.q_sample(schedule, actions, t, noise)
-        p = _cast(params)
+        p = policy.inference_params(cfg, params)
         cond = global_cond(p, cfg, batch, dtype, key=k_prop, train=train)
         eps = apply(p["noise_net"], x_t.astype(dtype), t, cond)
         loss = diffusion.masked_mse(eps, noise, mask)
@@ -246,7 +243,7 @@ def make(cfg) -> Policy:
     def sample_fn(params, obs, key, *, steps=None):
         n = policy.check_obs(cfg, obs, "obs")
         steps = cfg.sample_steps if steps is None else int(steps)
-        p = _cast(params)
+        p = policy.inference_params(cfg, params)
         cond = global_cond(p, cfg, obs, dtype)  # computed once, reused by every denoising step
         k_noise, k_steps = jax.random.split(key)
         x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)
