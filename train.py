@@ -42,6 +42,8 @@ def parse_args(argv=None):
     p.add_argument("--bf16", action="store_true", help="bfloat16 compute (float32 master params)")
     p.add_argument("--ema", type=float, default=None, help="EMA decay of params, e.g. 0.999 (default off)")
     p.add_argument("--no-augment", action="store_true", help="disable the random shift/crop augmentation")
+    p.add_argument("--device-data", action="store_true",
+                   help="copy the whole dataset to the accelerator once and gather batches there (same batches)")
     p.add_argument("--resume", action="store_true", help="continue from the run folder's latest checkpoint")
     p.add_argument("--save-every", type=int, default=None)
     p.add_argument("--max-minutes", type=float, default=None, help="stop (after saving) after this wall time")
@@ -155,6 +157,8 @@ def main(argv=None):
             tr_kwargs[name] = value
     if args.no_augment:
         tr_kwargs["augment"] = False
+    if args.device_data:
+        tr_kwargs["device_data"] = True
     tr_kwargs.update(tr_over)
     tcfg = TrainConfig(**tr_kwargs)
 
@@ -167,11 +171,6 @@ def main(argv=None):
             raise SystemExit(f"text encoder {args.text_encoder} gives {goal_table.shape[1]}-D embeddings, "
                              f"the policy expects goal_dim={pcfg.goal_dim}; pass --set goal_dim="
                              f"{goal_table.shape[1]}")
-
-    def add_goal(batch):
-        if goal_table is not None:
-            batch = dict(batch, goal=goal_table[batch["instruction"]])
-        return batch
 
     policy = ditjax.make_policy(pcfg)
     meta = {"policy_config": dataclasses.asdict(pcfg), "train_config": dataclasses.asdict(tcfg),
@@ -189,7 +188,7 @@ def main(argv=None):
           f"chunk {pcfg.chunk}; {len(dataset)} samples from {dataset.num_episodes} episodes; run folder {out}")
     try:
         train_lib.fit(policy, dataset, tcfg, out, meta=meta, resume=args.resume, evaluate=evaluate,
-                      progress=not args.no_progress, batch_transform=add_goal)
+                      progress=not args.no_progress, goal_table=goal_table)
     except train_lib.NonFiniteLossError as err:
         print(f"stopped: {err}", file=sys.stderr)
         return 2

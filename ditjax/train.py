@@ -54,6 +54,7 @@ class TrainConfig:
     keep_checkpoints: int = 2
     max_minutes: float = 0.0        # stop (after saving) once this much wall time has passed; 0: no limit
     flat_optimizer: bool = False    # AdamW moments as two flat vectors (see `flat_adamw_update`); same numbers
+    device_data: bool = False       # whole dataset in device memory, batches gathered in the step; same batches
 
 
 @jax.tree_util.register_dataclass
@@ -270,20 +271,26 @@ class _StopFlag:
 
 def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool = False,
         evaluate: Callable | None = None, progress: bool = True, max_steps_this_run: int | None = None,
-        batch_transform: Callable | None = None) -> TrainState:
+        batch_transform: Callable | None = None, goal_table=None) -> TrainState:
     """Train `policy` on `dataset` for `cfg.steps` steps, checkpointing into `run_dir`.
 
     meta: JSON-serialisable run description stored in every checkpoint (policy/train config, stats...).
     evaluate: optional `(params, step) -> dict` called every `cfg.eval_every` steps.
     max_steps_this_run: stop (after saving) once this many steps ran in this call; used to test resume.
     batch_transform: optional host-side hook applied to each numpy batch before it is sharded (in the data
-        thread).
+        thread); not with ``cfg.device_data``.
+    goal_table: optional float[num_instructions, D]; each batch gets ``goal = goal_table[instruction]``.
+    With ``cfg.device_data`` the whole dataset is copied to the device once and each step gathers its batch
+    there (`ditjax.data.dataset.gather`): the data thread only draws indices. Same batches as the host path.
     Raises NonFiniteLossError (after saving the last good state) when the loss becomes NaN/Inf.
     """
-    from ditjax.data.dataset import iterate
+    from ditjax.data import dataset as ds_lib
     from ditjax.metrics_log import MetricsLog
 
     run_dir = Path(run_dir)
+    if cfg.device_data and batch_transform is not None:
+        raise ValueError("device_data=True gathers each batch on the device, so a host-side batch_transform "
+                         "cannot run; pass goal_table= for goals, or train with device_data=False")
     mesh = make_mesh()
     n_dev = mesh.devices.size
     if cfg.batch_size % n_dev:
@@ -304,7 +311,24 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
         print(f"{run_dir}: already trained for {start} >= {cfg.steps} steps")
         return state
     state = replicate(state, mesh)
-    train_step = jit_train_step(make_train_step(policy, cfg, k_train), mesh)
+    step_fn = make_train_step(policy, cfg, k_train)
+    if cfg.device_data:
+        arrays = ds_lib.device_arrays(dataset, goal_table)
+        _check_device_room(ds_lib.device_bytes(arrays), mesh)
+        data = jax.device_put(arrays, NamedSharding(mesh, P()))
+        chunk = dataset.chunk
+        on_device = jit_train_step(lambda st, idx, d: step_fn(st, ds_lib.gather(d, idx, chunk)), mesh)
+        train_step = lambda st, idx: on_device(st, idx, data)  # noqa: E731
+        source = ds_lib.IndexSource(dataset)
+    else:
+        train_step = jit_train_step(step_fn, mesh)
+        source = dataset
+        if goal_table is not None:
+            table, user_transform = np.asarray(goal_table), batch_transform
+
+            def batch_transform(batch):
+                batch = dict(batch, goal=table[batch["instruction"]])
+                return batch if user_transform is None else user_transform(batch)
     log = MetricsLog(run_dir, start_step=start)
 
     def save():
@@ -323,8 +347,8 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
 
     bar = _progress(start, cfg.steps, progress)
     copy_in_thread = DEVICE_PUT_IN_THREAD
-    batches = iterate(dataset, cfg.batch_size, cfg.seed, start, prefetch=2, transform=batch_transform,  # this
-                      sharding=NamedSharding(mesh, P("data")) if copy_in_thread else None)  # process's rows
+    batches = ds_lib.iterate(source, cfg.batch_size, cfg.seed, start, prefetch=2, transform=batch_transform,
+                             sharding=NamedSharding(mesh, P("data")) if copy_in_thread else None)  # process's rows
     pending, t_last, ran, windows = None, time.perf_counter(), 0, 0
     deadline = time.perf_counter() + 60 * cfg.max_minutes if cfg.max_minutes > 0 else float("inf")
     with _StopFlag() as stop:
@@ -373,6 +397,17 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     log.plot()
     print(f"checkpoint: {path}")
     return state
+
+
+def _check_device_room(nbytes: int, mesh: Mesh) -> None:
+    """device_data: refuse a dataset that would take more than half of a device's memory, with the numbers."""
+    device = mesh.devices.flat[0]
+    stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+    limit = (stats or {}).get("bytes_limit")
+    if limit and nbytes > limit // 2:
+        raise ValueError(f"device_data=True: the dataset takes {nbytes / 2**30:.2f} GiB, more than half of the "
+                         f"{limit / 2**30:.2f} GiB of {device.device_kind}; train with device_data=False (batches "
+                         f"streamed from the host) or at a smaller --image-size")
 
 
 def budget_warning(cfg: TrainConfig, step: int, steps_per_s: float, seconds_left: float) -> str | None:

@@ -350,6 +350,25 @@ def test_prefetch_transform_runs_before_the_device_copy(dataset):
     np.testing.assert_array_equal(np.asarray(batch["actions"]), expected["actions"])
 
 
+def test_device_gather_gives_the_host_batch(dataset):
+    """`gather` on `device_arrays` is `Dataset.sample`: episode ends, padding, masks, order, goals; and the
+    index-only prefetcher yields the host path's indices."""
+    from ditjax.data import IndexSource, device_arrays, gather
+    table = np.arange(6, dtype=np.float32).reshape(2, 3)  # two instructions
+    arrays = jax.device_put(device_arrays(dataset, goal_table=table))
+    gathered = jax.jit(gather, static_argnums=2)
+    for idx in ([5, 6, 7, 20], [20, 5, 7, 0], batch_indices(3, 2, 4, len(dataset))):
+        got = jax.device_get(gathered(arrays, np.asarray(idx, np.int32), dataset.chunk))
+        want = dataset.sample(idx)
+        assert np.asarray(got["goal"]).tolist() == table[want["instruction"]].tolist()
+        del got["goal"]
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        jax.tree_util.tree_map(lambda g, w: np.testing.assert_array_equal(g, w), got, want)
+    with iterate(IndexSource(dataset), 4, seed=3, start_step=2, num_steps=1) as it:
+        (idx,) = list(it)
+    assert idx.dtype == np.int32 and idx.tolist() == batch_indices(3, 2, 4, len(dataset)).tolist()
+
+
 def test_prefetch_surfaces_loader_errors(dataset):
     class FailsOnSecondBatch:
         calls = 0

@@ -281,6 +281,24 @@ def test_flat_optimizer_trains_and_its_checkpoint_round_trips(policy, dataset, t
         train_lib.restore_state(tmp_path / "flat", train_lib.init_state(policy, tcfg(ema=0.9), jax.random.PRNGKey(0)))
 
 
+def test_device_data_trains_like_streamed_batches(policy, dataset, tmp_path):
+    """The dataset held on the device, batches gathered inside the step: the same run as batches streamed from
+    the host (same indices, augmentation keys and updates); a host hook is refused with the reason."""
+    cfg = tcfg(steps=3, save_every=0, log_every=1)
+    host = train_lib.fit(policy, dataset, cfg, tmp_path / "host", meta={}, progress=False)
+    dev = train_lib.fit(policy, dataset, tcfg(steps=3, save_every=0, log_every=1, device_data=True),
+                        tmp_path / "dev", meta={}, progress=False)
+    losses = [[r["loss"] for r in map(json.loads, (tmp_path / d / "metrics.jsonl").read_text().splitlines())]
+              for d in ("host", "dev")]
+    assert len(losses[0]) == 3
+    np.testing.assert_allclose(losses[1], losses[0], rtol=1e-5)
+    for a, b in zip(jax.tree_util.tree_leaves(dev.params), jax.tree_util.tree_leaves(host.params)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-6)
+    with pytest.raises(ValueError, match="batch_transform"):
+        train_lib.fit(policy, dataset, tcfg(device_data=True), tmp_path / "hook", meta={}, progress=False,
+                      batch_transform=lambda b: b)
+
+
 def test_flat_adamw_takes_one_norm_over_one_vector():
     """The point of the flat form: one concatenation and one reduction, however many leaves the params have
     (the per-leaf chain takes a reduction per leaf, twice)."""

@@ -1,7 +1,16 @@
 """Demonstration data: MCAP episodes, ROS 2 import, cached datasets, normalisation, augmentation."""
 
 from ditjax.data.augment import augment, augment_cameras
-from ditjax.data.dataset import Dataset, batch_indices, build_cache, iterate, load_dataset
+from ditjax.data.dataset import (
+    Dataset,
+    IndexSource,
+    batch_indices,
+    build_cache,
+    device_arrays,
+    gather,
+    iterate,
+    load_dataset,
+)
 from ditjax.data.episode import (
     Episode,
     EpisodeError,

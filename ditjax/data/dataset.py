@@ -221,6 +221,59 @@ class Dataset:
                 "action_mask": mask_BH, "instruction": self.instruction_ids[idx_B]}
 
 
+# ----------------------------------------------------------------------------------------------- on device
+
+
+def device_arrays(dataset: Dataset, goal_table=None) -> dict:
+    """Every array `gather` reads, as numpy (the images read whole from their memory maps).
+
+    With ``goal_table`` (float[num_instructions, D], e.g. the text encoder's embeddings) batches also get
+    ``goal = goal_table[instruction]``, as train.py's host-side hook adds it.
+    """
+    arrays = {"images": {c: np.ascontiguousarray(m) for c, m in dataset.images.items()},
+              "proprio": np.asarray(dataset.proprio, np.float32), "actions": np.asarray(dataset.actions, np.float32),
+              "episode_end": dataset._episode_end.astype(np.int32),
+              "instruction": dataset.instruction_ids.astype(np.int32)}
+    if goal_table is not None:
+        arrays["goal"] = np.asarray(goal_table, np.float32)
+    return arrays
+
+
+def device_bytes(arrays: dict) -> int:
+    import jax
+    return sum(int(np.asarray(x).nbytes) for x in jax.tree_util.tree_leaves(arrays))
+
+
+def gather(arrays: dict, idx_B, chunk: int) -> dict:
+    """`Dataset.sample` as a traceable function of `device_arrays`' output: the same batch for the same indices."""
+    import jax.numpy as jnp
+
+    idx_B = jnp.asarray(idx_B, jnp.int32)
+    steps_BH = idx_B[:, None] + jnp.arange(chunk, dtype=jnp.int32)[None, :]
+    end_B1 = arrays["episode_end"][idx_B][:, None]
+    mask_BH = steps_BH < end_B1
+    steps_BH = jnp.minimum(steps_BH, end_B1 - 1)
+    instruction = arrays["instruction"][idx_B]
+    batch = {"images": {c: m[idx_B] for c, m in arrays["images"].items()}, "proprio": arrays["proprio"][idx_B],
+             "actions": arrays["actions"][steps_BH], "action_mask": mask_BH, "instruction": instruction}
+    if "goal" in arrays:
+        batch["goal"] = arrays["goal"][instruction]
+    return batch
+
+
+class IndexSource:
+    """Stands in for a dataset in `iterate` when the data lives on the device: batches are just the indices."""
+
+    def __init__(self, dataset: Dataset):
+        self._n = len(dataset)
+
+    def __len__(self) -> int:
+        return self._n
+
+    def sample(self, indices) -> np.ndarray:
+        return np.asarray(indices, np.int32)
+
+
 def load_dataset(data_dir, *, image_size, chunk: int, cameras=None, cache_dir=None, skip_bad: bool = False,
                  stats=None) -> Dataset:
     """Builds (or reuses) the cache of ``data_dir`` and opens it; cache defaults to DATA_DIR/.ditjax_cache."""
