@@ -195,6 +195,8 @@ def setup_train_loop(spec):
             "--save-every", "0", "--no-progress", "--compile-cache", str(root / "xla")]
     if spec.get("flat_opt"):
         args += ["--set", "flat_optimizer=true"]
+    if spec.get("device_data"):
+        args += ["--device-data"]
     real_fit = T.fit
 
     def run(out: Path, n: int):
@@ -580,6 +582,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                     mem=0.14),
                   C("train_loop_small_flat", me, dict(kind="train_loop", flat_opt=True,
                                                       label=" (train.py loop, flat AdamW)", **small), mem=0.14),
+                  # the dataset in device memory, batches gathered in the step (TrainConfig.device_data)
+                  C("train_loop_small_device", me, dict(kind="train_loop", flat_opt=True, device_data=True,
+                                                        label=" (train.py loop, flat AdamW, data on device)",
+                                                        **small), mem=0.14),
                   C("train_ours_paper_bf16", me, dict(kind="train_ours", preset=sc["paper"], dtype="bf16",
                                                       batch=sc["batch"], image=img), mem=0.2)]
         extras += [C("train_ours_f32", me, dict(kind="train_ours", preset=pre, dtype="f32", batch=sc["batch"],
