@@ -102,6 +102,18 @@ def ensure_default_data(path: Path) -> Path:
     return path
 
 
+def _resumed_flat_optimizer(run_dir: Path) -> bool:
+    """The optimiser-state layout of the run being resumed: runs written before flat moments became the
+    default (tenth session) have per-leaf state and no `flat_optimizer` entry. A fresh folder gets the default."""
+    from ditjax import checkpoint as ckpt_lib
+    from ditjax.train import TrainConfig
+    try:
+        meta = ckpt_lib.load_meta(run_dir)
+    except (ckpt_lib.CheckpointError, FileNotFoundError):
+        return TrainConfig.flat_optimizer
+    return bool(meta.get("train_config", {}).get("flat_optimizer", False))
+
+
 def main(argv=None):
     args = parse_args(argv)
     from ditjax import compile_cache, xla_cpu
@@ -159,6 +171,8 @@ def main(argv=None):
         tr_kwargs["augment"] = False
     if args.device_data:
         tr_kwargs["device_data"] = True
+    if args.resume and "flat_optimizer" not in tr_over:
+        tr_kwargs["flat_optimizer"] = _resumed_flat_optimizer(out)
     tr_kwargs.update(tr_over)
     tcfg = TrainConfig(**tr_kwargs)
 

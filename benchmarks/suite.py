@@ -132,7 +132,7 @@ def setup_train_ours(spec):
     policy = ditjax.make_policy(cfg)
     batch = spec["batch"]
     tcfg = T.TrainConfig(steps=100_000, batch_size=batch, augment=spec.get("augment", False),
-                         ema=spec.get("ema", 0.0), flat_optimizer=spec.get("flat_opt", False))
+                         ema=spec.get("ema", 0.0), flat_optimizer=spec.get("flat_opt", True))
     state = T.init_state(policy, tcfg, jax.random.PRNGKey(0))
     rng = np.random.default_rng(0)
     data = jax.device_put({
@@ -193,8 +193,7 @@ def setup_train_loop(spec):
             str(batch), "--bf16", "--ema", "0.999", "--set", "warmup_steps=200",
             "--log-every", str(spec.get("log_every", 25)),
             "--save-every", "0", "--no-progress", "--compile-cache", str(root / "xla")]
-    if spec.get("flat_opt"):
-        args += ["--set", "flat_optimizer=true"]
+    args += ["--set", f"flat_optimizer={str(spec.get('flat_opt', True)).lower()}"]
     if spec.get("device_data"):
         args += ["--device-data"]
     real_fit = T.fit
@@ -572,20 +571,23 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   C("train_loop_small_main_put", me, dict(kind="train_loop", put_in_thread=False,
                                                           label=" (train.py loop, copy in the loop's thread)",
                                                           **small), mem=0.14),
-                  # flat AdamW moments (TrainConfig.flat_optimizer): the step with EMA as the loop runs it, and
-                  # the loop itself; the per-leaf step with EMA beside them
+                  # flat AdamW moments (TrainConfig.flat_optimizer, the default since the tenth session): the
+                  # step with EMA as the loop runs it, flat and per-leaf; the loop with per-leaf moments
                   C("train_ours_small_ema", me, dict(kind="train_ours", dtype="bf16", augment=True, ema=0.999,
-                                                     label=" (step alone, augmented, EMA)", **small), mem=0.14),
+                                                     flat_opt=False,
+                                                     label=" (step alone, augmented, EMA, per-leaf AdamW)",
+                                                     **small), mem=0.14),
                   C("train_ours_small_flat", me, dict(kind="train_ours", dtype="bf16", augment=True, ema=0.999,
-                                                      flat_opt=True, profile=5,
+                                                      profile=5,
                                                       label=" (step alone, augmented, EMA, flat AdamW)", **small),
                     mem=0.14),
-                  C("train_loop_small_flat", me, dict(kind="train_loop", flat_opt=True,
-                                                      label=" (train.py loop, flat AdamW)", **small), mem=0.14),
+                  C("train_loop_small_per_leaf", me, dict(kind="train_loop", flat_opt=False,
+                                                          label=" (train.py loop, per-leaf AdamW)", **small),
+                    mem=0.14),
                   # the dataset in device memory, batches gathered in the step (TrainConfig.device_data)
-                  C("train_loop_small_device", me, dict(kind="train_loop", flat_opt=True, device_data=True,
-                                                        label=" (train.py loop, flat AdamW, data on device)",
-                                                        **small), mem=0.14),
+                  C("train_loop_small_device", me, dict(kind="train_loop", device_data=True,
+                                                        label=" (train.py loop, data on device)", **small),
+                    mem=0.14),
                   C("train_ours_paper_bf16", me, dict(kind="train_ours", preset=sc["paper"], dtype="bf16",
                                                       batch=sc["batch"], image=img), mem=0.2)]
         extras += [C("train_ours_f32", me, dict(kind="train_ours", preset=pre, dtype="f32", batch=sc["batch"],
@@ -614,7 +616,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                              pool="nine_slice_autodiff"),
                   train_bf16("train_bf16_interior_pad_pool", " (max pool backward as interior-padded copies)",
                              pool="interior_pad_backward"),
-                  train_bf16("train_bf16_flat_opt", " (flat AdamW moments)", flat_opt=True, profile=5)]
+                  train_bf16("train_bf16_per_leaf_opt", " (per-leaf AdamW moments)", flat_opt=False)]
         graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
                                "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
         first += [lat_b1["lat_b1_default"], lat_b1["lat_b1_plain"], lat_b1["lat_b1_unroll"], lat_b1["lat_b1_vmapcams"],

@@ -53,7 +53,7 @@ class TrainConfig:
     eval_episodes: int = 16
     keep_checkpoints: int = 2
     max_minutes: float = 0.0        # stop (after saving) once this much wall time has passed; 0: no limit
-    flat_optimizer: bool = False    # AdamW moments as two flat vectors (see `flat_adamw_update`); same numbers
+    flat_optimizer: bool = True     # AdamW moments as two flat vectors (see `flat_adamw_update`); same numbers
     device_data: bool = False       # whole dataset in device memory, batches gathered in the step; same batches
 
 

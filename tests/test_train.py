@@ -189,15 +189,20 @@ def test_cli_writes_checkpoint_metrics_and_curve(data_dir, tmp_path):
     sys.path.insert(0, str(ROOT))
     import train as train_cli
     out = tmp_path / "run"
-    rc = train_cli.main(["--data", str(data_dir), "--preset", "tiny", "--steps", "4", "--batch-size", "4",
-                         "--out", str(out), "--log-every", "1", "--set", "warmup_steps=1", "--no-progress",
-                         "--cache", str(tmp_path / "cache")])
-    assert rc == 0
+    common = ["--data", str(data_dir), "--preset", "tiny", "--batch-size", "4", "--out", str(out), "--log-every",
+              "1", "--set", "warmup_steps=1", "--no-progress", "--cache", str(tmp_path / "cache")]
+    # a run with per-leaf moments (the layout of runs written before flat became the default) ...
+    assert train_cli.main(common + ["--steps", "4", "--set", "flat_optimizer=false"]) == 0
     meta = ckpt_lib.load_meta(out)
     assert meta["step"] == 4 and meta["policy_config"]["cameras"] == list(CAMS)
-    assert set(meta["stats"]) == {"proprio", "actions"}
+    assert set(meta["stats"]) == {"proprio", "actions"} and meta["train_config"]["flat_optimizer"] is False
+    # ... resumes without naming the layout (train.py reads it from the checkpoint), here with the data on device
+    assert train_cli.main(common + ["--steps", "6", "--resume", "--device-data"]) == 0
+    meta = ckpt_lib.load_meta(out)
+    assert meta["step"] == 6 and meta["train_config"]["flat_optimizer"] is False
+    assert meta["train_config"]["device_data"] is True
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
-    assert [r["step"] for r in rows] == [1, 2, 3, 4] and all(np.isfinite(r["loss"]) for r in rows)
+    assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6] and all(np.isfinite(r["loss"]) for r in rows)
     assert (out / "loss_curve.png").stat().st_size > 1000
     with pytest.raises(SystemExit, match="unknown field"):
         train_cli.main(["--data", str(data_dir), "--set", "no_such_field=1"])
@@ -277,8 +282,9 @@ def test_flat_optimizer_trains_and_its_checkpoint_round_trips(policy, dataset, t
     restored, meta = train_lib.restore_state(tmp_path / "flat", fresh)
     assert meta["step"] == 4 and leaves_equal(restored.opt_state, state.opt_state)
     assert leaves_equal(restored.params, state.params) and leaves_equal(restored.ema, state.ema)
+    per_leaf = train_lib.init_state(policy, tcfg(ema=0.9, flat_optimizer=False), jax.random.PRNGKey(0))
     with pytest.raises(ckpt_lib.CheckpointError, match="missing.*flat_optimizer=False"):
-        train_lib.restore_state(tmp_path / "flat", train_lib.init_state(policy, tcfg(ema=0.9), jax.random.PRNGKey(0)))
+        train_lib.restore_state(tmp_path / "flat", per_leaf)
 
 
 def test_device_data_trains_like_streamed_batches(policy, dataset, tmp_path):
