@@ -3,7 +3,8 @@
 #   bash benchmarks/aloha_train_eval.sh TASK STEPS EPISODES [PRESET] [MAX_MINUTES]
 # Environment: DEMOS (50), SIZE (image side, 128), BATCH (128), EMA (0.999), QUERY (1); CHUNKED=1 adds a
 # second evaluation with chunked execution (no ensembling, a query every 10 steps); TRAIN_EXTRA adds train.py
-# arguments (e.g. TRAIN_EXTRA="--set flat_optimizer=true"); SAVE_EVERY (5000: each save copies the 1.3 GB state
+# arguments (e.g. TRAIN_EXTRA="--eval-every 2000 --eval-episodes 100"); DEVICE_DATA (1: the decoded dataset is
+# copied to the GPU once and batches are gathered there, train.py --device-data; 0 streams them); SAVE_EVERY (5000: each save copies the 1.3 GB state
 # to the host and writes it while the loop waits; the end of the run always saves).
 # Writes the training log, loss curve, evaluation report and a video into $OUT.
 set -uo pipefail
@@ -23,7 +24,7 @@ python -m envs.generate --task "$TASK" --episodes "$DEMOS" --out "$DATA" --camer
 echo "generation took $((SECONDS - t0)) s"
 t1=$SECONDS
 python train.py --data "$DATA" --preset "$PRESET" --steps "$STEPS" --batch-size "$BATCH" --bf16 --ema "$EMA" --out "$RUN" \
-  --set warmup_steps=200 --log-every 100 --save-every "${SAVE_EVERY:-5000}" --no-progress --max-minutes "$MAXMIN" ${TRAIN_EXTRA:-} 2>&1 | tail -4
+  --set warmup_steps=200 --log-every 100 --save-every "${SAVE_EVERY:-5000}" --no-progress --max-minutes "$MAXMIN" $([ "${DEVICE_DATA:-1}" = 1 ] && echo --device-data) ${TRAIN_EXTRA:-} 2>&1 | tail -4
 echo "training took $((SECONDS - t1)) s"
 cp "$RUN/metrics.jsonl" "$OUT/${TASK}_metrics.jsonl"; cp "$RUN/loss_curve.png" "$OUT/${TASK}_loss.png" 2>/dev/null
 t2=$SECONDS
