@@ -226,6 +226,24 @@ def save_state(run_dir, state: TrainState, meta: dict, keep: int = 2) -> Path:
     return ckpt_lib.save(run_dir, int(state.step), state_templates(state), meta, keep=keep)
 
 
+BEST = "best"
+
+
+def save_best(run_dir, step: int, params, meta: dict) -> Path:
+    """The params of the best periodic evaluation, as a checkpoint of its own (`RUN/best/ckpt_<step>`, params
+    only, its result under meta["eval"]); `evaluate.py --checkpoint RUN/best` evaluates it. The rotation of the
+    run's own checkpoints never touches it."""
+    return ckpt_lib.save(Path(run_dir) / BEST, step, {"params": jax.device_get(params)}, meta, keep=1)
+
+
+def best_eval_success(run_dir) -> float:
+    """The success of `run_dir/best`, or -1 where there is none (so a resumed run keeps its best)."""
+    try:
+        return float(ckpt_lib.load_meta(Path(run_dir) / BEST)["eval"]["success"])
+    except (ckpt_lib.CheckpointError, FileNotFoundError, KeyError):
+        return -1.0
+
+
 def restore_state(run_dir, template: TrainState) -> tuple[TrainState, dict]:
     try:
         trees, meta = ckpt_lib.load(run_dir, state_templates(template))
@@ -275,7 +293,9 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     """Train `policy` on `dataset` for `cfg.steps` steps, checkpointing into `run_dir`.
 
     meta: JSON-serialisable run description stored in every checkpoint (policy/train config, stats...).
-    evaluate: optional `(params, step) -> dict` called every `cfg.eval_every` steps.
+    evaluate: optional `(params, step) -> dict` called every `cfg.eval_every` steps. Where it returns
+        "success", the evaluated params (the EMA if kept) of the best evaluation so far (the later one on a
+        tie) are also saved to `run_dir/best` (see `save_best`).
     max_steps_this_run: stop (after saving) once this many steps ran in this call; used to test resume.
     batch_transform: optional host-side hook applied to each numpy batch before it is sharded (in the data
         thread); not with ``cfg.device_data``.
@@ -350,6 +370,7 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     batches = ds_lib.iterate(source, cfg.batch_size, cfg.seed, start, prefetch=2, transform=batch_transform,
                              sharding=NamedSharding(mesh, P("data")) if copy_in_thread else None)  # process's rows
     pending, t_last, ran, windows = None, time.perf_counter(), 0, 0
+    best_success = best_eval_success(run_dir) if resume else -1.0
     deadline = time.perf_counter() + 60 * cfg.max_minutes if cfg.max_minutes > 0 else float("inf")
     with _StopFlag() as stop:
         try:
@@ -378,7 +399,11 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
                     save()
                 if evaluate is not None and cfg.eval_every and done % cfg.eval_every == 0:
                     params = state.ema if state.ema is not None else state.params
-                    log.write(dict({f"eval/{k}": v for k, v in evaluate(params, done).items()}, step=done))
+                    result = evaluate(params, done)
+                    log.write(dict({f"eval/{k}": v for k, v in result.items()}, step=done))
+                    if "success" in result and result["success"] >= best_success:
+                        best_success = float(result["success"])
+                        save_best(run_dir, done, params, dict(meta, eval=result))
                 if stop.signum is not None:
                     print(f"\nsignal {stop.signum}: saving at step {done} and stopping")
                     break

@@ -117,6 +117,32 @@ def test_sigterm_saves_and_stops(policy, dataset, tmp_path):
     assert meta["step"] == 2 and meta["note"] == "x"
 
 
+def test_best_evaluation_is_kept_apart_and_survives_resume(policy, dataset, tmp_path):
+    successes = {1: 0.2, 2: 0.5, 3: 0.4, 4: 0.3, 5: 0.5, 6: 0.1}
+    seen = {}
+
+    def evaluate(params, step):
+        seen[step] = jax.device_get(params)
+        return {"success": successes[step], "progress": 0.0}
+
+    run = tmp_path / "best_run"
+    state = train_lib.fit(policy, dataset, tcfg(steps=4, eval_every=1, save_every=0, keep_checkpoints=1), run,
+                          meta={"note": "x"}, progress=False, evaluate=evaluate)
+    template = {"params": jax.eval_shape(policy.init, jax.random.PRNGKey(0))}
+
+    def best_params():
+        return ckpt_lib.unflatten_like(template["params"], ckpt_lib.load_arrays(run / "best"), "params")
+    meta = ckpt_lib.load_meta(run / "best")
+    assert meta["step"] == 2 and meta["eval"]["success"] == 0.5 and meta["note"] == "x"
+    assert leaves_equal(best_params(), seen[2]) and not leaves_equal(best_params(), state.params)
+    assert ckpt_lib.resolve(run).name == "ckpt_00000004"  # the run's own checkpoints are not the best one
+    # resumed: a tie (step 5) replaces it, a worse result (step 6) does not
+    train_lib.fit(policy, dataset, tcfg(steps=6, eval_every=1, save_every=0, keep_checkpoints=1), run,
+                  meta={"note": "x"}, progress=False, evaluate=evaluate, resume=True)
+    assert ckpt_lib.load_meta(run / "best")["step"] == 5 and leaves_equal(best_params(), seen[5])
+    assert [p.name for p in (run / "best").glob("ckpt_*")] == ["ckpt_00000005"]
+
+
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     tree = {"params": {"a": np.arange(3, dtype=np.float32), "b": [np.ones((2, 2), np.float32)]}}
     ckpt_lib.save(tmp_path, 1, tree, {"x": 1})
