@@ -62,3 +62,20 @@ def test_bad_device_count_and_mismatched_task_are_refused(run_dir, tmp_path):
     with pytest.raises(MismatchError, match=r"cam_high.*action dimension 14 != the task's 7"):
         evaluate.main(["--checkpoint", str(run_dir), "--task", "franka_toast", "--episodes", "1",
                        "--out", str(tmp_path)])
+
+
+def test_periodic_eval_and_its_best_checkpoint(run_dir, tmp_path):
+    """train.py's periodic evaluation: the same rollout, repeatable for a step; the best weights it keeps
+    (`RUN/best`) are a checkpoint evaluate.py reads."""
+    from ditjax.evaluation import load_run, make_periodic_eval
+    loaded = load_run(run_dir)
+    policy = ditjax.make_policy(loaded.cfg)
+    periodic = make_periodic_eval(policy, loaded.meta, task=TASK, episodes=2, steps=4, query_every=2)
+    first = periodic(loaded.params, 10)
+    assert set(first) == {"success", "progress"} and 0.0 <= first["success"] <= 1.0
+    assert 0.0 <= first["progress"] <= 1.0 and periodic(loaded.params, 10) == first
+    T.save_best(tmp_path / "run", 10, loaded.params, dict(loaded.meta, eval=first))
+    best = load_run(tmp_path / "run" / T.BEST)  # what evaluate.py --checkpoint RUN/best loads
+    assert best.cfg == loaded.cfg and best.meta["eval"] == first and best.meta["step"] == 10
+    for a, b in zip(jax.tree_util.tree_leaves(best.params), jax.tree_util.tree_leaves(loaded.params)):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
