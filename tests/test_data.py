@@ -233,6 +233,17 @@ def test_cache_contents(dataset, data_dir):
     assert dataset.instructions == ("instr 0", "instr 1")
 
 
+def test_cache_is_the_same_for_any_number_of_workers(data_dir, tmp_path):
+    one = build_cache(data_dir, tmp_path / "one", (16, 16), workers=1)
+    three = build_cache(data_dir, tmp_path / "three", (16, 16), workers=3)
+    names = sorted(p.name for p in one.iterdir())
+    assert names == sorted(p.name for p in three.iterdir()) and "images_cam_high.npy" in names
+    for name in names:
+        if name.endswith(".npy"):
+            np.testing.assert_array_equal(np.load(one / name), np.load(three / name))
+    assert json.loads((one / "manifest.json").read_text()) == json.loads((three / "manifest.json").read_text())
+
+
 def test_chunk_masks_at_episode_ends(dataset):
     # step 5 of episode 0 (length 7): chunk of 4 has steps 5, 6 then 2 padded; step 7 starts episode 1.
     batch = dataset.sample([5, 6, 7, 20])

@@ -12,6 +12,9 @@ source files and arguments match, and rebuilt otherwise.
 
 from __future__ import annotations
 
+import collections
+import concurrent.futures
+import dataclasses
 import functools
 import json
 import os
@@ -65,8 +68,49 @@ def _warn_skipped(skipped):
         warnings.warn(f"skipped {len(skipped)} bad episode(s):\n  {listing}", stacklevel=3)
 
 
-def build_cache(data_dir, cache_dir, image_size, cameras=None, skip_bad: bool = False) -> pathlib.Path:
-    """Decodes every episode of ``data_dir`` once into ``cache_dir`` (reused if up to date); -> cache_dir."""
+def _read_resized(path, cams, hw):
+    """One episode, its images at the cache's size; an EpisodeError is returned rather than raised."""
+    try:
+        ep = read_episode(path, cameras=cams)
+    except EpisodeError as e:
+        return e
+    return dataclasses.replace(ep, images={c: _resize(ep.images[c], hw) for c in cams})
+
+
+def _read_in_order(infos, cams, hw, workers: int):
+    """Yields (info, episode or EpisodeError) in the order of ``infos``, decoding up to ``workers`` episodes at
+    once in threads (image decoding and decompression release the GIL). At most ``workers`` decoded episodes
+    wait at a time, so memory stays bounded by the episode size, not the dataset's."""
+    if workers <= 1:
+        for info in infos:
+            yield info, _read_resized(info.path, cams, hw)
+        return
+    pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ditjax-cache")
+    try:
+        pending = collections.deque()
+        for info in infos:
+            pending.append((info, pool.submit(_read_resized, info.path, cams, hw)))
+            if len(pending) >= workers:
+                info0, fut = pending.popleft()
+                yield info0, fut.result()
+        while pending:
+            info0, fut = pending.popleft()
+            yield info0, fut.result()
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)
+
+
+def default_cache_workers() -> int:
+    return max(1, min(8, os.cpu_count() or 1))
+
+
+def build_cache(data_dir, cache_dir, image_size, cameras=None, skip_bad: bool = False,
+                workers: int | None = None) -> pathlib.Path:
+    """Decodes every episode of ``data_dir`` once into ``cache_dir`` (reused if up to date); -> cache_dir.
+
+    ``workers`` episodes are decoded at a time (default: up to 8, one per CPU); the cache is the same for any
+    number."""
+    workers = default_cache_workers() if workers is None else int(workers)
     data_dir, cache_dir = pathlib.Path(data_dir), pathlib.Path(cache_dir)
     hw = _image_size(image_size)
     paths = episode_paths(data_dir)
@@ -121,26 +165,27 @@ def build_cache(data_dir, cache_dir, image_size, cameras=None, skip_bad: bool = 
         manifest_path.unlink()  # the cache is invalid from here until the new manifest lands
     tag = uuid.uuid4().hex[:8]
     tmp_images = {c: cache_dir / f".images_{c}.npy.tmp-{tag}" for c in cams}
+    reader = None
     try:
         images = {c: np.lib.format.open_memmap(tmp_images[c], mode="w+", dtype=np.uint8, shape=(capacity, *hw, 3))
                   for c in cams}
         proprio, actions, instr_ids, starts, instructions = [], [], [], [0], {}
         # Pass 2: decode, resize, write. A file that passed pass 1 can still fail here (bad JPEG, wrong counts).
-        for info in good:
-            try:
-                ep = read_episode(info.path, cameras=cams)
-            except EpisodeError as e:
+        reader = _read_in_order(good, cams, hw, workers)  # closed below, which stops its threads on an error
+        for info, ep in reader:
+            if isinstance(ep, EpisodeError):
                 if not skip_bad:
-                    raise
-                skipped.append((pathlib.Path(info.path).name, str(e)))
+                    raise ep
+                skipped.append((pathlib.Path(info.path).name, str(ep)))
                 continue
             lo, T = starts[-1], ep.num_steps
             for c in cams:
-                images[c][lo:lo + T] = _resize(ep.images[c], hw)
+                images[c][lo:lo + T] = ep.images[c]
             proprio.append(ep.proprio)
             actions.append(ep.actions)
             instr_ids.append(np.full(T, instructions.setdefault(ep.instruction, len(instructions)), np.int32))
             starts.append(lo + T)
+        reader.close()
         if len(starts) == 1:
             raise EpisodeError(f"no readable episode in {str(data_dir)!r}")
         for c in cams:
@@ -148,6 +193,8 @@ def build_cache(data_dir, cache_dir, image_size, cameras=None, skip_bad: bool = 
             del images[c]
             os.replace(tmp_images[c], cache_dir / f"images_{c}.npy")
     finally:
+        if reader is not None:
+            reader.close()
         for t in tmp_images.values():
             if t.exists():
                 t.unlink()
