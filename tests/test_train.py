@@ -331,6 +331,21 @@ def test_device_data_trains_like_streamed_batches(policy, dataset, tmp_path):
                       batch_transform=lambda b: b)
 
 
+def test_device_data_refuses_a_dataset_over_half_the_device_memory():
+    class Device:
+        device_kind = "Fake GPU"
+
+        def memory_stats(self):
+            return {"bytes_limit": 8 * 2**30}
+
+    class Mesh:
+        devices = np.array([Device()], dtype=object)
+
+    train_lib._check_device_room(4 * 2**30, Mesh())  # exactly half fits
+    with pytest.raises(ValueError, match=r"takes 4\.50 GiB, more than half of the 8\.00 GiB of Fake GPU"):
+        train_lib._check_device_room(int(4.5 * 2**30), Mesh())
+
+
 def test_flat_adamw_takes_one_norm_over_one_vector():
     """The point of the flat form: one concatenation and one reduction, however many leaves the params have
     (the per-leaf chain takes a reduction per leaf, twice)."""
