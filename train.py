@@ -209,9 +209,8 @@ def main(argv=None):
     curve = out / "loss_curve.png"
     if curve.exists():
         print(f"loss curve: {curve}")
-    if train_lib.best_eval_success(out) >= 0:
-        from ditjax import checkpoint as ckpt_lib
-        best = ckpt_lib.load_meta(out / train_lib.BEST)
+    best = train_lib.best_meta(out)
+    if best is not None:
         print(f"best periodic evaluation: step {best['step']}, success {best['eval']['success']:.3f} "
               f"(evaluate it with: python evaluate.py --checkpoint {out / train_lib.BEST})")
     return 0

@@ -236,12 +236,19 @@ def save_best(run_dir, step: int, params, meta: dict) -> Path:
     return ckpt_lib.save(Path(run_dir) / BEST, step, {"params": jax.device_get(params)}, meta, keep=1)
 
 
+def best_meta(run_dir) -> dict | None:
+    """The meta of `run_dir/best` (its step and, under "eval", its result), or None where there is none."""
+    try:
+        meta = ckpt_lib.load_meta(Path(run_dir) / BEST)
+    except (ckpt_lib.CheckpointError, FileNotFoundError):
+        return None
+    return meta if "success" in meta.get("eval", {}) else None
+
+
 def best_eval_success(run_dir) -> float:
     """The success of `run_dir/best`, or -1 where there is none (so a resumed run keeps its best)."""
-    try:
-        return float(ckpt_lib.load_meta(Path(run_dir) / BEST)["eval"]["success"])
-    except (ckpt_lib.CheckpointError, FileNotFoundError, KeyError):
-        return -1.0
+    meta = best_meta(run_dir)
+    return -1.0 if meta is None else float(meta["eval"]["success"])
 
 
 def restore_state(run_dir, template: TrainState) -> tuple[TrainState, dict]:

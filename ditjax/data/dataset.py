@@ -81,10 +81,7 @@ def _read_in_order(infos, cams, hw, workers: int):
     """Yields (info, episode or EpisodeError) in the order of ``infos``, decoding up to ``workers`` episodes at
     once in threads (image decoding and decompression release the GIL). At most ``workers`` decoded episodes
     wait at a time, so memory stays bounded by the episode size, not the dataset's."""
-    if workers <= 1:
-        for info in infos:
-            yield info, _read_resized(info.path, cams, hw)
-        return
+    workers = max(1, workers)
     pool = concurrent.futures.ThreadPoolExecutor(max_workers=workers, thread_name_prefix="ditjax-cache")
     try:
         pending = collections.deque()
@@ -171,7 +168,7 @@ def build_cache(data_dir, cache_dir, image_size, cameras=None, skip_bad: bool = 
                   for c in cams}
         proprio, actions, instr_ids, starts, instructions = [], [], [], [0], {}
         # Pass 2: decode, resize, write. A file that passed pass 1 can still fail here (bad JPEG, wrong counts).
-        reader = _read_in_order(good, cams, hw, workers)  # closed below, which stops its threads on an error
+        reader = _read_in_order(good, cams, hw, workers)  # closed in `finally`, which stops its threads
         for info, ep in reader:
             if isinstance(ep, EpisodeError):
                 if not skip_bad:
@@ -185,7 +182,6 @@ def build_cache(data_dir, cache_dir, image_size, cameras=None, skip_bad: bool = 
             actions.append(ep.actions)
             instr_ids.append(np.full(T, instructions.setdefault(ep.instruction, len(instructions)), np.int32))
             starts.append(lo + T)
-        reader.close()
         if len(starts) == 1:
             raise EpisodeError(f"no readable episode in {str(data_dir)!r}")
         for c in cams:
