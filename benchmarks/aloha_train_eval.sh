@@ -5,7 +5,8 @@
 #   DEMOS (50), SIZE (image side, 128), BATCH (128), EMA (0.999), QUERY (1), SEED (training seed, 0; a seed
 #   other than 0 suffixes the run folder and output names with _s<SEED>);
 #   CHUNKED=1 adds a second evaluation with chunked execution (no ensembling, a query every 10 steps);
-#   TRAIN_EXTRA adds train.py arguments (e.g. TRAIN_EXTRA="--eval-every 2000 --eval-episodes 100");
+#   TRAIN_EXTRA adds train.py arguments (e.g. TRAIN_EXTRA="--eval-every 2000 --eval-episodes 100"; with periodic
+#   evaluation, the best one, RUN/best, is evaluated too, into ${NAME}_best_report.json);
 #   DEVICE_DATA (1: the decoded dataset is copied to the GPU once and batches are gathered there, train.py
 #   --device-data; 0 streams them); SAVE_EVERY (5000: each save copies the 1.3 GB state to the host while the
 #   loop waits; the end of the run always saves); GENERATE_ONLY=1 stops after the demonstrations.
@@ -43,6 +44,13 @@ python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-e
   2>&1 | grep -v "it/s\|ep/s" | tail -8
 echo "evaluation took $((SECONDS - t2)) s"
 cp "$RUN/eval/report.json" "$OUT/${NAME}_report.json"; cp "$RUN/eval/run0_episode0.mp4" "$OUT/${NAME}_episode0.mp4" 2>/dev/null
+if [ -d "$RUN/best" ]; then  # the best periodic evaluation (other episodes: keys 10000 + step), on evaluate.py's 500
+  t4=$SECONDS
+  python evaluate.py --checkpoint "$RUN/best" --episodes "$EPISODES" --seed 0 --query-every "$QUERY" --videos 0 \
+    --out "$RUN/eval_best" 2>&1 | grep -v "it/s\|ep/s" | tail -8
+  echo "evaluation of the best periodic checkpoint took $((SECONDS - t4)) s"
+  cp "$RUN/eval_best/report.json" "$OUT/${NAME}_best_report.json"
+fi
 if [ "${CHUNKED:-0}" = 1 ]; then
   t3=$SECONDS
   python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-every 10 --ensemble none --videos 0 \
