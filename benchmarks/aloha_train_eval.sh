@@ -44,7 +44,10 @@ python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-e
   2>&1 | grep -v "it/s\|ep/s" | tail -8
 echo "evaluation took $((SECONDS - t2)) s"
 cp "$RUN/eval/report.json" "$OUT/${NAME}_report.json"; cp "$RUN/eval/run0_episode0.mp4" "$OUT/${NAME}_episode0.mp4" 2>/dev/null
-if [ -d "$RUN/best" ]; then  # the best periodic evaluation (other episodes: keys 10000 + step), on evaluate.py's 500
+# the best periodic evaluation (other episodes: keys 10000 + step), on evaluate.py's 500, unless it is the last step
+BEST_STEP=$(python -c "import sys; from ditjax import train; m = train.best_meta(sys.argv[1]); print(m['step'] if m else '')" "$RUN")
+if [ -n "$BEST_STEP" ] && [ "$BEST_STEP" != "$STEPS" ]; then
+  echo "best periodic evaluation at step $BEST_STEP"
   t4=$SECONDS
   python evaluate.py --checkpoint "$RUN/best" --episodes "$EPISODES" --seed 0 --query-every "$QUERY" --videos 0 \
     --out "$RUN/eval_best" 2>&1 | grep -v "it/s\|ep/s" | tail -8
