@@ -206,9 +206,9 @@ def main(argv=None):
     except train_lib.NonFiniteLossError as err:
         print(f"stopped: {err}", file=sys.stderr)
         return 2
-    curve = out / "loss_curve.png"
-    if curve.exists():
-        print(f"loss curve: {curve}")
+    for what, curve in (("loss curve", out / "loss_curve.png"), ("evaluation curve", out / train_lib.EVAL_CURVE)):
+        if curve.exists():
+            print(f"{what}: {curve}")
     best = train_lib.best_meta(out)
     if best is not None:
         print(f"best periodic evaluation: step {best['step']}, success {best['eval']['success']:.3f} "

@@ -30,17 +30,19 @@ class MetricsLog:
             return []
         return [json.loads(line) for line in self.path.read_text().splitlines() if line.strip()]
 
-    def plot(self, key: str = "loss") -> Path | None:
+    def plot(self, key: str = "loss", *, name: str | None = None, title: str | None = None,
+             log_y: bool = True) -> Path | None:
+        """`key` against the step as a PNG beside the log (`<key>_curve.png` unless `name`); None if < 2 points."""
         pts = [(r["step"], r[key]) for r in self.rows() if key in r and math.isfinite(r[key])]
         if len(pts) < 2:
             return None
-        out = self.path.with_name(f"{key}_curve.png")
+        out = self.path.with_name(name or f"{key}_curve.png")
         try:
             import cv2  # noqa: F401
         except ImportError:
-            print(f"loss curve skipped: OpenCV is not installed (the data is in {self.path})")
+            print(f"{out.name} skipped: OpenCV is not installed (the data is in {self.path})")
             return None
-        plot_curve(np.array(pts, dtype=np.float64), out, title=f"{key} vs step", log_y=True)
+        plot_curve(np.array(pts, dtype=np.float64), out, title=title or f"{key} vs step", log_y=log_y)
         return out
 
 
@@ -49,6 +51,7 @@ def plot_curve(xy: np.ndarray, path, *, title: str = "", log_y: bool = False, si
     plot_curves({"": xy}, path, title=title, log_y=log_y, size=size)
 
 
+_MARKED_POINTS = 40
 _COLOURS = ((200, 60, 20), (20, 120, 220), (40, 160, 40), (160, 40, 160))  # BGR
 
 
@@ -90,6 +93,9 @@ def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, siz
         colour = _COLOURS[i % len(_COLOURS)]
         pts = np.array([px(a, b) for a, b in zip(x, y)], np.int32)
         cv2.polylines(img, [pts], False, colour, 2, cv2.LINE_AA)
+        if len(pts) <= _MARKED_POINTS:  # a sparse series (periodic evaluations): mark each point
+            for p in pts:
+                cv2.circle(img, (int(p[0]), int(p[1])), 4, colour, -1, cv2.LINE_AA)
         if label:
             cv2.line(img, (w - right - 150, top + 18 + 18 * i), (w - right - 125, top + 18 + 18 * i), colour, 2)
             cv2.putText(img, label, (w - right - 118, top + 22 + 18 * i), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)

@@ -227,6 +227,7 @@ def save_state(run_dir, state: TrainState, meta: dict, keep: int = 2) -> Path:
 
 
 BEST = "best"
+EVAL_CURVE = "eval_curve.png"  # success of the periodic evaluations against the step
 
 
 def save_best(run_dir, step: int, params, meta: dict) -> Path:
@@ -427,6 +428,7 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
             batches.close()
         path = save()
     log.plot()
+    log.plot("eval/success", name=EVAL_CURVE, title="periodic evaluation: success vs step", log_y=False)
     print(f"checkpoint: {path}")
     return state
 

@@ -136,6 +136,10 @@ def test_best_evaluation_is_kept_apart_and_survives_resume(policy, dataset, tmp_
     assert meta["step"] == 2 and meta["eval"]["success"] == 0.5 and meta["note"] == "x"
     assert leaves_equal(best_params(), seen[2]) and not leaves_equal(best_params(), state.params)
     assert ckpt_lib.resolve(run).name == "ckpt_00000004"  # the run's own checkpoints are not the best one
+    curve = run / train_lib.EVAL_CURVE  # the periodic successes plotted against the step
+    import cv2
+    img = cv2.imread(str(curve))
+    assert img.shape == (480, 800, 3) and (img == (200, 60, 20)).all(axis=-1).sum() > 50  # the series' colour
     # resumed: a tie (step 5) replaces it, a worse result (step 6) does not
     train_lib.fit(policy, dataset, tcfg(steps=6, eval_every=1, save_every=0, keep_checkpoints=1), run,
                   meta={"note": "x"}, progress=False, evaluate=evaluate, resume=True)
@@ -230,6 +234,7 @@ def test_cli_writes_checkpoint_metrics_and_curve(data_dir, tmp_path):
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
     assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6] and all(np.isfinite(r["loss"]) for r in rows)
     assert (out / "loss_curve.png").stat().st_size > 1000
+    assert not (out / train_lib.EVAL_CURVE).exists()  # no periodic evaluation, no evaluation curve
     with pytest.raises(SystemExit, match="unknown field"):
         train_cli.main(["--data", str(data_dir), "--set", "no_such_field=1"])
 
