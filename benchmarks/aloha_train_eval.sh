@@ -2,7 +2,8 @@
 # Issue-6 end-to-end check on one GPU: scripted demos -> train a DiT-Block Policy -> evaluate N episodes.
 #   bash benchmarks/aloha_train_eval.sh TASK STEPS EPISODES [PRESET] [MAX_MINUTES]
 # Environment:
-#   DEMOS (50), SIZE (image side, 128), BATCH (128), EMA (0.999), QUERY (1), SEED (training seed, 0; a seed
+#   DEMOS (50), SIZE (image side, 128), BATCH (128), EMA (0.999), QUERY (1), ENSEMBLE_M (the temporal-ensembling
+#   weight exp(-m*i) of the evaluations, 0.01; see benchmarks/eval_settings.sh), SEED (training seed, 0; a seed
 #   other than 0 suffixes the run folder and output names with _s<SEED>);
 #   CHUNKED=1 adds a second evaluation with chunked execution (no ensembling, a query every 10 steps);
 #   TRAIN_EXTRA adds train.py arguments (e.g. TRAIN_EXTRA="--eval-every 2000 --eval-episodes 100"; with periodic
@@ -40,7 +41,7 @@ python train.py --data "$DATA" --preset "$PRESET" --steps "$STEPS" --batch-size 
 echo "training took $((SECONDS - t1)) s"
 cp "$RUN/metrics.jsonl" "$OUT/${NAME}_metrics.jsonl"; cp "$RUN/loss_curve.png" "$OUT/${NAME}_loss.png" 2>/dev/null
 t2=$SECONDS
-python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-every "$QUERY" --videos 1 --out "$RUN/eval" \
+python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-every "$QUERY" --ensemble-m "${ENSEMBLE_M:-0.01}" --videos 1 --out "$RUN/eval" \
   2>&1 | grep -v "it/s\|ep/s" | tail -8
 echo "evaluation took $((SECONDS - t2)) s"
 cp "$RUN/eval/report.json" "$OUT/${NAME}_report.json"; cp "$RUN/eval/run0_episode0.mp4" "$OUT/${NAME}_episode0.mp4" 2>/dev/null
@@ -49,7 +50,7 @@ BEST_STEP=$(python -c "import sys; from ditjax import train; m = train.best_meta
 if [ -n "$BEST_STEP" ] && [ "$BEST_STEP" != "$STEPS" ]; then
   echo "best periodic evaluation at step $BEST_STEP"
   t4=$SECONDS
-  python evaluate.py --checkpoint "$RUN/best" --episodes "$EPISODES" --seed 0 --query-every "$QUERY" --videos 0 \
+  python evaluate.py --checkpoint "$RUN/best" --episodes "$EPISODES" --seed 0 --query-every "$QUERY" --ensemble-m "${ENSEMBLE_M:-0.01}" --videos 0 \
     --out "$RUN/eval_best" 2>&1 | grep -v "it/s\|ep/s" | tail -8
   echo "evaluation of the best periodic checkpoint took $((SECONDS - t4)) s"
   cp "$RUN/eval_best/report.json" "$OUT/${NAME}_best_report.json"
