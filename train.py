@@ -14,6 +14,7 @@ import argparse
 import dataclasses
 import json
 import sys
+import time
 from pathlib import Path
 
 # The built-in default job: small enough to finish on a 2-core CPU in about ten minutes.
@@ -144,8 +145,10 @@ def main(argv=None):
     cameras = tuple(args.cameras) if args.cameras else first.cameras
     image_size = tuple(args.image_size) if args.image_size else tuple(first.image_shapes[cameras[0]])
     chunk = args.chunk or pol_over.get("chunk") or ditjax.PolicyConfig.preset(preset).chunk
+    t_data = time.perf_counter()
     dataset = ds_lib.load_dataset(data_dir, image_size=image_size, chunk=chunk, cameras=cameras,
                                   cache_dir=args.cache, skip_bad=args.skip_bad)
+    t_data = time.perf_counter() - t_data
     cfg_kwargs = dict(cameras=dataset.cameras, image_size=dataset.image_size,
                       proprio_dim=dataset.manifest["proprio_dim"], action_dim=dataset.manifest["action_dim"])
     if args.chunk:
@@ -199,7 +202,8 @@ def main(argv=None):
     import jax
     n = ditjax.count_params(jax.eval_shape(policy.init, jax.random.PRNGKey(0)))
     print(f"preset {preset}: {n / 1e6:.2f}M parameters, cameras {pcfg.cameras}, images {pcfg.image_size}, "
-          f"chunk {pcfg.chunk}; {len(dataset)} samples from {dataset.num_episodes} episodes; run folder {out}")
+          f"chunk {pcfg.chunk}; {len(dataset)} samples from {dataset.num_episodes} episodes (loaded in {t_data:.1f} s); "
+          f"run folder {out}")
     try:
         train_lib.fit(policy, dataset, tcfg, out, meta=meta, resume=args.resume, evaluate=evaluate,
                       progress=not args.no_progress, goal_table=goal_table)

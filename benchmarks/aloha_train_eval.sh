@@ -12,7 +12,7 @@
 #   --device-data; 0 streams them); SAVE_EVERY (5000: each save copies the 1.3 GB state to the host while the
 #   loop waits; the end of the run always saves); GENERATE_ONLY=1 stops after the demonstrations.
 # The demonstrations (always seed 0) are generated once per task and reused by later runs.
-# Writes the training log, loss curve, evaluation report and a video into $OUT.
+# Writes the training output (with its startup timings), metrics, loss curve, evaluation report and a video into $OUT.
 set -uo pipefail
 TASK=${1:-aloha_transfer_cube}; STEPS=${2:-4000}; EPISODES=${3:-500}; PRESET=${4:-dit_release}; MAXMIN=${5:-5}
 OUT=${OUT:-/tmp/ditjax_e2e}
@@ -37,7 +37,8 @@ fi
 t1=$SECONDS
 python train.py --data "$DATA" --preset "$PRESET" --steps "$STEPS" --batch-size "$BATCH" --bf16 --ema "$EMA" --out "$RUN" \
   --seed "$SEED" --set warmup_steps=200 --log-every 100 --save-every "${SAVE_EVERY:-5000}" --no-progress \
-  --max-minutes "$MAXMIN" $([ "${DEVICE_DATA:-1}" = 1 ] && echo --device-data) ${TRAIN_EXTRA:-} 2>&1 | tail -5
+  --max-minutes "$MAXMIN" $([ "${DEVICE_DATA:-1}" = 1 ] && echo --device-data) ${TRAIN_EXTRA:-} 2>&1 \
+  | tee "$OUT/${NAME}_train.txt" | tail -6
 echo "training took $((SECONDS - t1)) s"
 cp "$RUN/metrics.jsonl" "$OUT/${NAME}_metrics.jsonl"; cp "$RUN/loss_curve.png" "$OUT/${NAME}_loss.png" 2>/dev/null
 t2=$SECONDS

@@ -315,6 +315,7 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     from ditjax.data import dataset as ds_lib
     from ditjax.metrics_log import MetricsLog
 
+    t_fit = time.perf_counter()
     run_dir = Path(run_dir)
     if cfg.device_data and batch_transform is not None:
         raise ValueError("device_data=True gathers each batch on the device, so a host-side batch_transform "
@@ -338,12 +339,15 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     if start >= cfg.steps:
         print(f"{run_dir}: already trained for {start} >= {cfg.steps} steps")
         return state
-    state = replicate(state, mesh)
+    state = jax.block_until_ready(replicate(state, mesh))
+    startup = {"state_s": time.perf_counter() - t_fit}  # where a run's wait before its first step goes
     step_fn = make_train_step(policy, cfg, k_train)
     if cfg.device_data:
+        t0 = time.perf_counter()
         arrays = ds_lib.device_arrays(dataset, goal_table)
         _check_device_room(ds_lib.device_bytes(arrays), mesh)
-        data = jax.device_put(arrays, NamedSharding(mesh, P()))
+        data = jax.block_until_ready(jax.device_put(arrays, NamedSharding(mesh, P())))
+        startup["device_copy_s"] = time.perf_counter() - t0
         chunk = dataset.chunk
         on_device = jit_train_step(lambda st, idx, d: step_fn(st, ds_lib.gather(d, idx, chunk)), mesh)
         train_step = lambda st, idx: on_device(st, idx, data)  # noqa: E731
@@ -380,6 +384,7 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     pending, t_last, ran, windows = None, time.perf_counter(), 0, 0
     best_success = best_eval_success(run_dir) if resume else -1.0
     deadline = time.perf_counter() + 60 * cfg.max_minutes if cfg.max_minutes > 0 else float("inf")
+    t_loop, unlogged_startup = time.perf_counter(), None
     with _StopFlag() as stop:
         try:
             for step in range(start, cfg.steps):
@@ -387,11 +392,18 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
                 state, metrics = train_step(state, batch if copy_in_thread else shard_batch(batch, mesh))
                 if pending is not None:
                     host = finish_step(*pending)
+                    if pending[0] == start:  # the first step's metrics are back: compilation is over
+                        startup["first_step_s"] = time.perf_counter() - t_loop
+                        print("startup: " + ", ".join(f"{k[:-2].replace('_', ' ')} {v:.1f} s"
+                                                      for k, v in startup.items()))
+                        unlogged_startup = startup  # goes into the run's first log row
                     if (pending[0] + 1) % cfg.log_every == 0:
                         now = time.perf_counter()
                         rate = cfg.log_every / max(now - t_last, 1e-9)
                         t_last = now
-                        log.write(dict(host, step=pending[0] + 1, steps_per_s=rate, lr=_lr(cfg, pending[0])))
+                        log.write(dict(host, step=pending[0] + 1, steps_per_s=rate, lr=_lr(cfg, pending[0]),
+                                       **({"startup": unlogged_startup} if unlogged_startup else {})))
+                        unlogged_startup = None
                         bar.set_postfix(loss=f"{float(host['loss']):.4f}", sps=f"{rate:.2f}")
                         windows += 1
                         if windows == 2:  # the first window holds the compilation; judge the budget on the second

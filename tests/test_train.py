@@ -232,6 +232,9 @@ def test_cli_writes_checkpoint_metrics_and_curve(data_dir, tmp_path):
     assert meta["step"] == 6 and meta["train_config"]["flat_optimizer"] is False
     assert meta["train_config"]["device_data"] is True
     rows = [json.loads(l) for l in (out / "metrics.jsonl").read_text().splitlines()]
+    startup = [r for r in rows if "startup" in r]  # in each run's first row: where its wait before step 1 went
+    assert [r["step"] for r in startup] == [1, 5] and "device_copy_s" in startup[1]["startup"]
+    assert all(v > 0 for r in startup for v in r["startup"].values()) and "device_copy_s" not in startup[0]["startup"]
     assert [r["step"] for r in rows] == [1, 2, 3, 4, 5, 6] and all(np.isfinite(r["loss"]) for r in rows)
     assert (out / "loss_curve.png").stat().st_size > 1000
     assert not (out / train_lib.EVAL_CURVE).exists()  # no periodic evaluation, no evaluation curve
