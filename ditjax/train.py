@@ -384,7 +384,7 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
     pending, t_last, ran, windows = None, time.perf_counter(), 0, 0
     best_success = best_eval_success(run_dir) if resume else -1.0
     deadline = time.perf_counter() + 60 * cfg.max_minutes if cfg.max_minutes > 0 else float("inf")
-    t_loop, unlogged_startup = time.perf_counter(), None
+    t_loop = time.perf_counter()
     with _StopFlag() as stop:
         try:
             for step in range(start, cfg.steps):
@@ -396,14 +396,12 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
                         startup["first_step_s"] = time.perf_counter() - t_loop
                         print("startup: " + ", ".join(f"{k[:-2].replace('_', ' ')} {v:.1f} s"
                                                       for k, v in startup.items()))
-                        unlogged_startup = startup  # goes into the run's first log row
                     if (pending[0] + 1) % cfg.log_every == 0:
                         now = time.perf_counter()
                         rate = cfg.log_every / max(now - t_last, 1e-9)
                         t_last = now
                         log.write(dict(host, step=pending[0] + 1, steps_per_s=rate, lr=_lr(cfg, pending[0]),
-                                       **({"startup": unlogged_startup} if unlogged_startup else {})))
-                        unlogged_startup = None
+                                       **({"startup": startup} if windows == 0 else {})))  # run's first row
                         bar.set_postfix(loss=f"{float(host['loss']):.4f}", sps=f"{rate:.2f}")
                         windows += 1
                         if windows == 2:  # the first window holds the compilation; judge the budget on the second
