@@ -102,9 +102,14 @@ def expert_rollout(task: str, n_seeds: int, seed: int = 2024, *, attempts: int =
 
 
 def _pin_to_one_cpu() -> None:
-    """Before JAX starts: one schedulable CPU, so XLA:CPU sizes its thread pool to one (see the module text)."""
+    """Before JAX starts: one schedulable CPU, so XLA:CPU sizes its thread pool to one (see the module text).
+    Under pytest-xdist each worker's children take a CPU of their own (worker gwK: the K-th allowed CPU, modulo
+    their number), so two workers' rollouts do not share one core."""
     if hasattr(os, "sched_setaffinity"):
-        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+        cpus = sorted(os.sched_getaffinity(0))
+        worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+        k = int(worker[2:]) if worker[2:].isdigit() else 0
+        os.sched_setaffinity(0, {cpus[k % len(cpus)]})
 
 
 def _child(task: str, n_seeds: int, seed: int, out: str) -> None:

@@ -40,3 +40,14 @@ def test_rollout_child_pins_itself_to_one_cpu():
             "_pin_to_one_cpu(); after = os.sched_getaffinity(0); "
             "assert len(after) == 1 and after <= before, (before, after)")
     subprocess.run([sys.executable, "-c", code], cwd=Path(__file__).resolve().parents[1], check=True)
+
+
+@pytest.mark.skipif(not hasattr(os, "sched_setaffinity") or len(os.sched_getaffinity(0)) < 2,
+                    reason="needs Linux CPU affinity and two allowed CPUs")
+def test_children_of_two_xdist_workers_take_different_cpus():
+    """Under `pytest -n 2` the two workers' rollout children each pin to a CPU of their own, not both to the first."""
+    code = "import os; from tests.isolated import _pin_to_one_cpu; _pin_to_one_cpu(); print(*os.sched_getaffinity(0))"
+    root = Path(__file__).resolve().parents[1]
+    got = [subprocess.run([sys.executable, "-c", code], cwd=root, check=True, capture_output=True, text=True,
+                          env={**os.environ, "PYTEST_XDIST_WORKER": w}).stdout.split() for w in ("gw0", "gw1")]
+    assert all(len(g) == 1 for g in got) and got[0] != got[1], got
