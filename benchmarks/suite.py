@@ -529,6 +529,9 @@ SMOKE = dict(preset="tiny", image=32, batch=2, small_batch=2, small_image=32, la
              physics_worlds=(1, 2), paper="tiny", peak_n=256)   # --smoke: the same cases at toy sizes, for CPU checks
 
 
+TRITON_ANY = {"XLA_FLAGS": "--xla_gpu_triton_gemm_any=true"}
+
+
 def cases(groups, ref, task, roll_steps, sc=FULL):
     """Ordered so the greedy wave packing gives: training; latency + rollout; the optional extras last."""
     me = str(Path(__file__).resolve())
@@ -536,10 +539,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
     C = harness.Case
     first, second, extras = [C("peak", me, {"kind": "peak", "n": sc["peak_n"]}, mem=0.04)], [], []
 
-    def train_bf16(name, label="", **kw):  # dit_release, bf16, the full batch: the main row and its A/B variants
+    def train_bf16(name, label="", env=None, **kw):  # dit_release, bf16, the full batch: the main row, A/B variants
         # (0.25 of an H100 is 19.9 GiB: a 0.18 cap, 14.3 GiB, ran out of memory there; the step's peak is 12.6 GiB)
         return C(name, me, dict(kind="train_ours", preset=pre, dtype="bf16", batch=sc["batch"], image=img,
-                                **({"label": label} if label else {}), **kw), mem=0.25)
+                                **({"label": label} if label else {}), **kw), mem=0.25, env=env or {})
 
     def lat(name, batch, dtype, variant, env=None, mem=None, **kw):
         return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
@@ -627,7 +630,16 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                       env=graphs, unroll=True, vmap_cameras=True),
                   lat("lat_b1_precast_unroll_graphs", 1, "bf16",
                       "plan + params cast once + unroll, command buffers incl. WHILE",
-                      env=graphs, unroll=True, precast=True, profile=20)]
+                      env=graphs, unroll=True, precast=True, profile=20),
+                  # every GEMM through XLA's Triton emitter, which fuses the GEMM's elementwise producers and
+                  # consumers (layer norm + modulation before, bias + GELU / gate + residual after) into it
+                  lat("lat_b1_precast_triton", 1, "bf16", "plan + params cast once, Triton GEMMs with fusions",
+                      env=TRITON_ANY, precast=True, profile=20),
+                  lat("lat_b1_precast_unroll_graphs_triton", 1, "bf16",
+                      "plan + params cast once + unroll, command buffers incl. WHILE, Triton GEMMs with fusions",
+                      env={"XLA_FLAGS": graphs["XLA_FLAGS"] + " " + TRITON_ANY["XLA_FLAGS"]}, unroll=True,
+                      precast=True, profile=20),
+                  train_bf16("train_bf16_triton", " (Triton GEMMs with fusions)", env=TRITON_ANY)]
     if "rollout" in groups:
         def mode(label, worlds, **kw):
             return dict(label=label, task=task, worlds=worlds, steps=roll_steps, image=img, preset=pre, **kw)
@@ -652,6 +664,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         n_query = max(sc["worlds"])
         second.append(lat(f"roll_query_{n_query}", n_query, "bf16",
                           f"plan (default), one rollout query of {n_query} worlds", mem=0.3, iters=10, profile=3))
+        second.append(lat(f"roll_query_{n_query}_triton", n_query, "bf16",
+                          f"plan + Triton GEMMs with fusions, one rollout query of {n_query} worlds", mem=0.3,
+                          iters=10, env=TRITON_ANY, profile=3))
         extras.append(lat(f"roll_query_{n_query}_cudnn", n_query, "bf16",
                           f"plan + cuDNN attention, one rollout query of {n_query} worlds", mem=0.3, iters=10,
                           attention="cudnn"))  # A/B of the row above; last, so it runs only if time is left
