@@ -632,7 +632,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                       "plan + params cast once + unroll, command buffers incl. WHILE",
                       env=graphs, unroll=True, precast=True, profile=20),
                   # every GEMM through XLA's Triton emitter, which fuses the GEMM's elementwise producers and
-                  # consumers (layer norm + modulation before, bias + GELU / gate + residual after) into it
+                  # consumers (the modulation's scale and shift before, bias + GELU / gate + residual after) into it
                   lat("lat_b1_precast_triton", 1, "bf16", "plan + params cast once, Triton GEMMs with fusions",
                       env=TRITON_ANY, precast=True, profile=20),
                   lat("lat_b1_precast_unroll_graphs_triton", 1, "bf16",
