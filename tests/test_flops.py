@@ -125,3 +125,15 @@ def test_bf16_agreement_reuses_finished_runs_and_trains_only_the_rest(tmp_path, 
     assert trained == ["f32_seed1"]
     text = (tmp_path / "agreement.md").read_text()
     assert "+1.00%" in text and "Noise floor" in text
+
+
+def test_query_flop_split_parts_add_up_and_only_the_decoder_scales_with_the_ddim_steps():
+    """benchmarks/query_flops.py: tokenizers + encoder + decoder is the whole query; the decoder (its steps of
+    blocks and their per-step modulation plan) is linear in the step count, the rest does not depend on it."""
+    import query_flops
+    two, four = query_flops.split("tiny", steps=2), query_flops.split("tiny", steps=4)
+    for s in (two, four):
+        assert min(s.values()) > 0
+        assert abs(s["tokenizers"] + s["encoder"] + s["decoder"] - s["total"]) < 1e-9 * s["total"]
+    assert four["tokenizers"] == two["tokenizers"] and four["encoder"] == two["encoder"]
+    assert abs(four["decoder"] - 2 * two["decoder"]) < 1e-9 * four["decoder"]
