@@ -335,19 +335,25 @@ def setup_latency_ours(spec):
     obs = jax.device_put({"images": {c: rng.integers(0, 255, (batch, size, size, 3), dtype=np.uint8)
                                      for c in cfg.cameras},
                           "proprio": rng.normal(size=(batch, cfg.proprio_dim)).astype(np.float32)})
-    kw = {k: spec[k] for k in ("plan", "unroll", "vmap_cameras") if k in spec}
+    kw = {k: spec[k] for k in ("plan", "unroll", "vmap_cameras", "fused") if k in spec}
     key = jax.random.PRNGKey(1)
 
-    def sample(p, o, k):
-        return unnormalize(stats, policy.sample(p, o, k, **kw))
+    def sample(p, o, k, **extra):
+        return unnormalize(stats, policy.sample(p, o, k, **{**kw, **extra}))
     flops = model_flops(lambda: lambda p, o, k: sample(p, o, k), params, obs, key)
     fn = jax.jit(sample).lower(params, obs, key).compile()
+    check = {}
+    if spec.get("fused"):  # the Pallas kernels against the XLA decoder, same inputs, on this card
+        ours = np.asarray(fn(params, obs, key), np.float32)
+        xla = np.asarray(jax.jit(lambda p, o, k: sample(p, o, k, fused=False))(params, obs, key), np.float32)
+        check = {"max_abs_diff_vs_xla": float(np.abs(ours - xla).max()), "max_abs_xla": float(np.abs(xla).max())}
 
     def timed():
         t = time_calls(lambda: fn(params, obs, key), spec.get("iters", 100), warmup=5, sync=_ready)
         return _maybe_profile(spec, lambda: fn(params, obs, key), {
             "impl": "ditjax", "variant": spec.get("variant", "default"), "batch": batch, "dtype": dtype,
-            "p50_ms": float(np.median(t)) * 1e3, "p99_ms": float(np.percentile(t, 99)) * 1e3, "gflop": flops / 1e9})
+            "p50_ms": float(np.median(t)) * 1e3, "p99_ms": float(np.percentile(t, 99)) * 1e3, "gflop": flops / 1e9,
+            **check})
     return timed
 
 
@@ -554,7 +560,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                   lat("lat_b1_unroll", 1, "bf16", "plan + unroll", unroll=True),
                                   lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True),
                                   lat("lat_b1_precast", 1, "bf16", "plan, params cast to bf16 once (inference_params)",
-                                      precast=True, profile=20)]}
+                                      precast=True, profile=20),
+                                  # each decoder block as four Pallas kernels (ditjax/fused_decoder.py)
+                                  lat("lat_b1_precast_fused", 1, "bf16", "plan + params cast once + fused Pallas "
+                                      "decoder blocks", precast=True, fused=True, profile=20)]}
     if "train" in groups:
         first += [train_main]
         if ref:
@@ -602,7 +611,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         second += [lat("lat_b1_cudnn", 1, "bf16", "plan + cuDNN attention", attention="cudnn"),
                    lat("lat_b1_vmapcams_cudnn", 1, "bf16", "plan + vmapped cameras + cuDNN attention",
                        vmap_cameras=True, attention="cudnn"),
-                   lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan (default)")]
+                   lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan (default)"),
+                   lat("lat_bN_bf16_precast", sc["lat_batch"], "bf16", "plan + params cast once", precast=True),
+                   lat("lat_bN_bf16_precast_fused", sc["lat_batch"], "bf16",
+                       "plan + params cast once + fused Pallas decoder blocks", precast=True, fused=True)]
         if ref:
             second.append(C("lat_ref", me, dict(kind="latency_ref", reference=ref, batches=[1, sc["lat_batch"]],
                                                 modes=["f32", "bf16"]), mem=0.06))
@@ -623,7 +635,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
                                "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
         first += [lat_b1["lat_b1_default"], lat_b1["lat_b1_plain"], lat_b1["lat_b1_unroll"], lat_b1["lat_b1_vmapcams"],
-                  lat_b1["lat_b1_precast"],
+                  lat_b1["lat_b1_precast"], lat_b1["lat_b1_precast_fused"],
+                  lat("lat_b1_precast_fused_unroll_graphs", 1, "bf16",
+                      "plan + params cast once + fused Pallas decoder blocks + unroll, command buffers incl. WHILE",
+                      env=graphs, unroll=True, precast=True, fused=True, profile=20),
                   lat("lat_b1_graphs", 1, "bf16", "plan, command buffers incl. WHILE", env=graphs),
                   lat("lat_b1_unroll_vmap_graphs", 1, "bf16",
                       "plan + unroll + vmapped cameras, command buffers incl. WHILE",
@@ -667,6 +682,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         second.append(lat(f"roll_query_{n_query}_triton", n_query, "bf16",
                           f"plan + Triton GEMMs with fusions, one rollout query of {n_query} worlds", mem=0.3,
                           iters=10, env=TRITON_ANY, profile=3))
+        second.append(lat(f"roll_query_{n_query}_fused", n_query, "bf16",
+                          f"plan + fused Pallas decoder blocks, one rollout query of {n_query} worlds", mem=0.3,
+                          iters=10, fused=True, profile=3))
         extras.append(lat(f"roll_query_{n_query}_cudnn", n_query, "bf16",
                           f"plan + cuDNN attention, one rollout query of {n_query} worlds", mem=0.3, iters=10,
                           attention="cudnn"))  # A/B of the row above; last, so it runs only if time is left
@@ -708,7 +726,8 @@ def write_tables(results, out: Path):
             r["x_ref_best"] = min(ref) / r["p50_ms"]
     (out / "latency.md").write_text(markdown_table(lat, [
         ("impl", "impl"), ("variant", "variant"), ("batch", "batch"), ("dtype", "precision"), ("p50_ms", "p50 ms"),
-        ("p99_ms", "p99 ms"), ("gflop", "GFLOP/call"), ("x_ref_best", "x ref best")]) + "\n")
+        ("p99_ms", "p99 ms"), ("gflop", "GFLOP/call"), ("x_ref_best", "x ref best"),
+        ("max_abs_diff_vs_xla", "max abs diff, fused vs XLA decoder"), ("max_abs_xla", "max abs action")]) + "\n")
     roll = [dict(x) for r in results for x in r.get("rows", []) if "steps_s" in x]
     qflop = next((r["query_gflop"] for r in results if r.get("query_gflop")), None)
     # each policy row against the sequential loop at its own query rate; physics rows against q = 1

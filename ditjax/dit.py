@@ -30,7 +30,7 @@ import math
 import jax
 import jax.numpy as jnp
 
-from ditjax import nn
+from ditjax import fused_decoder, nn
 from ditjax.dit_decoder import (DECODERS, MODULATIONS, adaln_body, adaln_condition, adaln_modulation, block_apply,
                                 block_init, post_norm_block, post_norm_block_init, split_keys)
 
@@ -177,10 +177,19 @@ def decode_plan(params, enc, ts_K, cfg):
     return jnp.stack([v.astype(dtype) for v in vecs], axis=2)
 
 
-def decode_planned(params, noisy_BTA, plan_k, cfg):
-    """`decode` at one sampling step, given that step's slice [B, M, d] of `decode_plan`; eval mode."""
+def decode_planned(params, noisy_BTA, plan_k, cfg, *, fused: bool = False):
+    """`decode` at one sampling step, given that step's slice [B, M, d] of `decode_plan`; eval mode.
+
+    fused=True runs each block as four Pallas kernels (`fused_decoder.adaln_block`) on tokens padded to a
+    power of two; same numbers up to float round-off."""
     n = len(MODULATIONS)
     x = _action_tokens(params, noisy_BTA, plan_k.dtype)
+    if fused:
+        t = x.shape[1]
+        x = jnp.pad(x, ((0, 0), (0, fused_decoder.padded_tokens(t) - t), (0, 0)))
+        for i, p in enumerate(params["decoder"]):
+            x = fused_decoder.adaln_block(p, x, plan_k, n * i, heads=cfg.heads, t_valid=t)
+        return final_apply(params["eps_out"], x[:, :t], plan_k[:, -2], plan_k[:, -1])
     for i, p in enumerate(params["decoder"]):
         mods = tuple(plan_k[:, n * i + j] for j in range(n))
         x = adaln_body(p, x, mods, heads=cfg.heads, rate=0.0, key=None, train=False)

@@ -23,7 +23,7 @@ from typing import Callable, Mapping, NamedTuple
 import jax
 import jax.numpy as jnp
 
-from ditjax import diffusion, dit, nn, vision
+from ditjax import diffusion, dit, fused_decoder, nn, vision
 
 KINDS = ("dit", "act", "dp_unet", "dp_transformer")
 COMPUTE_DTYPES = ("float32", "bfloat16")
@@ -362,7 +362,7 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
         return value, metrics
 
     def sample(params, obs, key, *, steps: int | None = None, plan: bool = True, unroll: int | bool = 1,
-               vmap_cameras: bool | None = None):
+               vmap_cameras: bool | None = None, fused: bool = False):
         """Action chunk [B, chunk, A] (normalised) by K deterministic DDIM steps.
 
         The encoder runs once. plan=True (adaLN decoders) computes every block's modulation for all K steps
@@ -370,10 +370,18 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
         K steps one straight-line program (longer compiles; no measured gain yet, see benchmarks/NOTES.md);
         vmap_cameras: see `obs_encoder_apply`; None (default) vmaps at batch 1 only, where it measured faster
         (H200: 6.79 against 7.36 ms p50, benchmarks/RESULTS.md) and leaves larger batches, where grouped
-        convolutions are unmeasured, to one tokenizer call per camera. All keep the numbers of the plain loop
-        (float round-off aside).
+        convolutions are unmeasured, to one tokenizer call per camera. fused=True (needs plan) runs each
+        decoder block as four Pallas kernels instead of about fifteen XLA ones (`fused_decoder`; off the GPU it
+        runs in Pallas' interpreter, slowly). All keep the numbers of the plain loop (float round-off aside).
         """
         n = check_obs(cfg, obs, "obs")
+        if fused:
+            if not (plan and cfg.decoder in dit.PLANNED_DECODERS):
+                raise ValueError(f"sample(fused=True) needs plan=True and an adaLN decoder "
+                                 f"{dit.PLANNED_DECODERS}; got plan={plan}, decoder={cfg.decoder!r}")
+            why = fused_decoder.unsupported_reason(cfg.d_model, cfg.heads, cfg.ffn_dim)
+            if why:
+                raise ValueError(f"sample(fused=True): {why}; pass fused=False")
         vmap_cameras = (n == 1) if vmap_cameras is None else bool(vmap_cameras)
         steps = cfg.sample_steps if steps is None else int(steps)
         k_noise, k_steps = jax.random.split(key)
@@ -383,7 +391,8 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
         x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)
         if plan and cfg.decoder in dit.PLANNED_DECODERS:
             ts = jnp.asarray(diffusion.ddim_timesteps(cfg.train_timesteps, steps))
-            return diffusion.ddim_sample(lambda x, t_B, _k, plan_k: dit.decode_planned(net, x, plan_k, cfg),
+            return diffusion.ddim_sample(lambda x, t_B, _k, plan_k: dit.decode_planned(net, x, plan_k, cfg,
+                                                                                         fused=fused),
                                          schedule, x_T, k_steps, steps=steps, unroll=unroll,
                                          per_step=dit.decode_plan(net, enc, ts, cfg))
         return diffusion.ddim_sample(lambda x, t_B, _k: dit.decode(net, x, t_B, enc, cfg), schedule, x_T, k_steps,

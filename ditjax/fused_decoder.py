@@ -1,0 +1,262 @@
+"""The adaLN decoder block at sampling time as four Pallas (Triton) kernels instead of about fifteen XLA ones.
+
+At batch 1 a policy call is launch-bound: about 1,200 kernels of 2-3 us each, 450 of them GEMMs and about
+600 elementwise fusions around them (benchmarks/NOTES.md, latency). This block is one kernel per dependent
+matmul stage, with the layer norms, modulations, bias, GELU, gates and residuals fused into them:
+
+1. `_attn_kernel`, grid (B, heads): LayerNorm 1, shift/scale, the head's q/k/v projections, softmax attention
+   over the valid tokens; writes the head's [T, dh] slice of the attention output.
+2. `_out_kernel`, grid (B, D / tile): the output projection, its gate and the residual add.
+3. `_mlp_in_kernel`, grid (B, ffn / tile): LayerNorm 2, shift/scale, linear1 and GELU.
+4. `_mlp_out_kernel`, grid (B, D / tile): linear2, its gate and the residual add.
+
+Eval mode only (no dropout), for the planned decoders (`dit.decode_planned`): the six modulation vectors come
+from the sampling plan. Tokens are padded to a power of two (Triton's tile rule); padded keys are masked out
+of the softmax and padded rows are dropped by the caller. Matmuls take the compute dtype with f32
+accumulation; norms and softmax run in f32; the residual stream is stored in the compute dtype, as in
+`dit_decoder.adaln_body`. Lowered for anything but CUDA, the kernels run in Pallas' interpreter (slow; tests).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+from jax import lax
+
+TILE = 64            # default width of the K and N tiles every kernel loops over
+LN_EPS = 1e-5        # nn.layer_norm's default
+_NEG = -1e30         # softmax mask value for padded keys (finite: exp underflows to exactly 0)
+
+
+def padded_tokens(t: int) -> int:
+    """The token count the kernels run on: the next power of two, at least 16 (Triton's smallest dot)."""
+    return max(16, 1 << (t - 1).bit_length())
+
+
+def pick_tile(d: int, ffn: int) -> int:
+    """The widest tile up to TILE that divides both widths (16 if none does; `unsupported_reason` says so)."""
+    tile = TILE
+    while tile > 16 and (d % tile or ffn % tile):
+        tile //= 2
+    return tile
+
+
+def unsupported_reason(d: int, heads: int, ffn: int, tile: int | None = None) -> str | None:
+    """Why these kernels cannot run a decoder of this width with this tile (None: they can)."""
+    tile = pick_tile(d, ffn) if tile is None else tile
+
+    def pow2(n):
+        return n >= 16 and n & (n - 1) == 0
+    if d % heads:
+        return f"width {d} is not divisible by {heads} heads"
+    if not pow2(d // heads):
+        return f"head width {d // heads} is not a power of two >= 16"
+    if not pow2(tile):
+        return f"tile {tile} is not a power of two >= 16"
+    if d % tile or ffn % tile:
+        return f"width {d} and ffn width {ffn} must be multiples of the tile, {tile}"
+    try:
+        from jax.experimental import pallas  # noqa: F401
+        from jax.experimental.pallas import triton  # noqa: F401
+    except ImportError as e:  # pragma: no cover - jax without Pallas
+        return f"jax.experimental.pallas is unavailable ({e})"
+    return None
+
+
+# ----------------------------------------------------------------------------------------------- kernels
+# Refs arrive with the batch axis squeezed away: x [Tp, D], plan [M, D], weights whole.
+
+def _ln_stats(x_ref, width, tile):
+    """Per-row mean and 1/std of x_ref [Tp, width] in f32, two passes over tile-wide column blocks."""
+    rows = x_ref.shape[0]
+    n = width // tile
+
+    def sum_body(c, s):
+        return s + x_ref[:, pl_ds(c * tile, tile)].astype(jnp.float32).sum(axis=1)
+    mean = lax.fori_loop(0, n, sum_body, jnp.zeros((rows,), jnp.float32)) / width
+
+    def var_body(c, s):
+        dev = x_ref[:, pl_ds(c * tile, tile)].astype(jnp.float32) - mean[:, None]
+        return s + (dev * dev).sum(axis=1)
+    var = lax.fori_loop(0, n, var_body, jnp.zeros((rows,), jnp.float32)) / width
+    return mean, lax.rsqrt(var + LN_EPS)
+
+
+def _modulated_tile(x_ref, c, tile, mean, rstd, norm_refs, plan_ref, shift_row, dtype):
+    """Column block c of layer_norm(x) * scale + shift (scale is the plan row after shift), in dtype."""
+    sl = pl_ds(c * tile, tile)
+    y = (x_ref[:, sl].astype(jnp.float32) - mean[:, None]) * rstd[:, None]
+    if norm_refs is not None:
+        w_ref, b_ref = norm_refs
+        y = y * w_ref[sl].astype(jnp.float32)[None] + b_ref[sl].astype(jnp.float32)[None]
+    # The reference's modulation is x * scale + shift, rounded to the compute dtype like adaln_body's.
+    y = y.astype(dtype).astype(jnp.float32)
+    y = y * plan_ref[shift_row + 1, sl].astype(jnp.float32)[None] + plan_ref[shift_row, sl].astype(jnp.float32)[None]
+    return y.astype(dtype)
+
+
+def _dot(a, b):
+    return jnp.dot(a, b, preferred_element_type=jnp.float32)
+
+
+def _attn_kernel(x_ref, plan_ref, *refs, row, t_valid, dh, has_norm, dtype, tile):
+    if has_norm:
+        nw_ref, nb_ref, *refs = refs
+        norm = (nw_ref, nb_ref)
+    else:
+        norm = None
+    wq_ref, bq_ref, wk_ref, bk_ref, wv_ref, bv_ref, o_ref = refs
+    h = pl_program_id(1)
+    hs = pl_ds(h * dh, dh)
+    rows, width = x_ref.shape
+    mean, rstd = _ln_stats(x_ref, width, tile)
+
+    def proj_body(c, acc):
+        q, k, v = acc
+        xm = _modulated_tile(x_ref, c, tile, mean, rstd, norm, plan_ref, row, dtype)
+        ks = pl_ds(c * tile, tile)
+        return (q + _dot(xm, wq_ref[ks, hs]), k + _dot(xm, wk_ref[ks, hs]), v + _dot(xm, wv_ref[ks, hs]))
+    zero = jnp.zeros((rows, dh), jnp.float32)
+    q, k, v = lax.fori_loop(0, width // tile, proj_body, (zero, zero, zero))
+    # Biases added in f32, then rounded to the compute dtype as the XLA path's projections are.
+    q = (q + bq_ref[hs].astype(jnp.float32)[None]).astype(dtype)
+    k = (k + bk_ref[hs].astype(jnp.float32)[None]).astype(dtype)
+    v = (v + bv_ref[hs].astype(jnp.float32)[None]).astype(dtype)
+    s = lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) / math.sqrt(dh)
+    key_ok = lax.broadcasted_iota(jnp.int32, (rows, rows), 1) < t_valid
+    s = jnp.where(key_ok, s, _NEG)
+    p = jnp.exp(s - s.max(axis=1, keepdims=True))
+    p = p / p.sum(axis=1, keepdims=True)
+    o_ref[:, hs] = _dot(p.astype(dtype), v).astype(o_ref.dtype)
+
+
+def _out_kernel(a_ref, x_ref, plan_ref, w_ref, b_ref, out_ref, *, gate_row, tile, n_tile):
+    """out = x + gate * (a @ W + b) on the program's n_tile output columns (K in tile-wide steps)."""
+    n = pl_program_id(1)
+    ns = pl_ds(n * n_tile, n_tile)
+    rows, k_width = a_ref.shape
+
+    def body(c, acc):
+        ks = pl_ds(c * tile, tile)
+        return acc + _dot(a_ref[:, ks], w_ref[ks, ns])
+    y = lax.fori_loop(0, k_width // tile, body, jnp.zeros((rows, n_tile), jnp.float32))
+    y = (y + b_ref[ns].astype(jnp.float32)[None]).astype(out_ref.dtype).astype(jnp.float32)
+    g = plan_ref[gate_row, ns].astype(jnp.float32)[None]
+    gated = (y * g).astype(out_ref.dtype).astype(jnp.float32)
+    out_ref[:, ns] = (x_ref[:, ns].astype(jnp.float32) + gated).astype(out_ref.dtype)
+
+
+def _mlp_in_kernel(x_ref, plan_ref, *refs, row, has_norm, dtype, tile):
+    if has_norm:
+        nw_ref, nb_ref, *refs = refs
+        norm = (nw_ref, nb_ref)
+    else:
+        norm = None
+    w_ref, b_ref, h_ref = refs
+    n = pl_program_id(1)
+    ns = pl_ds(n * tile, tile)
+    rows, width = x_ref.shape
+    mean, rstd = _ln_stats(x_ref, width, tile)
+
+    def body(c, acc):
+        xm = _modulated_tile(x_ref, c, tile, mean, rstd, norm, plan_ref, row, dtype)
+        return acc + _dot(xm, w_ref[pl_ds(c * tile, tile), ns])
+    y = lax.fori_loop(0, width // tile, body, jnp.zeros((rows, tile), jnp.float32))
+    y = (y + b_ref[ns].astype(jnp.float32)[None]).astype(dtype).astype(jnp.float32)
+    # gelu with the tanh approximation (nn.gelu_tanh), written out: tanh via exp lowers everywhere.
+    u = math.sqrt(2.0 / math.pi) * (y + 0.044715 * y * y * y)
+    tanh_u = 1.0 - 2.0 / (jnp.exp(2.0 * u) + 1.0)
+    h_ref[:, ns] = (0.5 * y * (1.0 + tanh_u)).astype(h_ref.dtype)
+
+
+# Pallas names are bound lazily, so importing ditjax never requires Pallas.
+def pl_ds(start, size):
+    from jax.experimental import pallas as pl
+    return pl.ds(start, size)
+
+
+def pl_program_id(axis):
+    from jax.experimental import pallas as pl
+    return pl.program_id(axis)
+
+
+# ----------------------------------------------------------------------------------------------- the block
+
+def _call(kernel, grid, operands, batched, out, *, interpret, num_warps):
+    """pallas_call with one program per (batch row, grid[1] index); `batched[i]`: operand i has a batch axis."""
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plgpu
+
+    def spec(x, has_batch):
+        if has_batch:
+            return pl.BlockSpec((None, *x.shape[1:]), lambda b, j, _n=x.ndim: (b,) + (0,) * (_n - 1))
+        return pl.BlockSpec(x.shape, lambda b, j, _n=x.ndim: (0,) * _n)
+    return pl.pallas_call(
+        kernel, out_shape=out, grid=grid,
+        in_specs=[spec(x, bt) for x, bt in zip(operands, batched)],
+        out_specs=pl.BlockSpec((None, *out.shape[1:]), lambda b, j: (b, 0, 0)),
+        compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=2),
+        interpret=interpret)(*operands)
+
+
+def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid: int, tile: int | None = None,
+                interpret: bool | None = None):
+    """One adaLN decoder block on padded tokens x [B, Tp, D] (Tp = `padded_tokens(t_valid)`).
+
+    plan_BMD holds the block's six modulation vectors at rows shift_row .. shift_row + 5 in
+    `dit_decoder.MODULATIONS` order (the layout of `dit.decode_plan`). Rows t_valid.. of x are padding: they
+    are never attended to and their outputs are meaningless. interpret=None: Triton when lowered for CUDA, Pallas'
+    interpreter on any other platform.
+    """
+    b, tp, d = x_BTD.shape
+    ffn_w = params["linear1"]["w"].shape[1]
+    tile = pick_tile(d, ffn_w) if tile is None else tile
+    why = unsupported_reason(d, heads, ffn_w, tile)
+    if why:
+        raise ValueError(f"fused decoder block: {why}; use the XLA path (sample(..., fused=False))")
+    if tp != padded_tokens(t_valid):
+        raise ValueError(f"fused decoder block: {tp} token rows for {t_valid} valid tokens; pad to "
+                         f"{padded_tokens(t_valid)} (padded_tokens)")
+    if interpret is None:  # decided when lowering: Triton for CUDA, the interpreter anywhere else
+        def run(interp):
+            return adaln_block(params, x_BTD, plan_BMD, shift_row, heads=heads, t_valid=t_valid, tile=tile,
+                               interpret=interp)
+        return lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
+    dtype = x_BTD.dtype
+    dh = d // heads
+
+    def w(p):
+        return p["w"].astype(dtype)
+
+    def bias(p):
+        return p["b"].astype(dtype)
+
+    def norm_ops(name):
+        n = params[name]
+        return [n["scale"], n["bias"]] if "scale" in n else []
+
+    sa = params["self_attn"]
+    call = functools.partial(_call, interpret=interpret)
+    n1 = norm_ops("norm1")
+    ops = [x_BTD, plan_BMD, *n1, w(sa["q"]), bias(sa["q"]), w(sa["k"]), bias(sa["k"]), w(sa["v"]), bias(sa["v"])]
+    attn = call(functools.partial(_attn_kernel, row=shift_row, t_valid=t_valid, dh=dh, has_norm=bool(n1),
+                                  dtype=dtype, tile=tile),
+                (b, heads), ops, [True, True] + [False] * (len(ops) - 2),
+                jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=8)
+    # The two projections back to width d get narrower column tiles, so that d = 512 still spreads over 16
+    # programs (each reads the whole [Tp, K] input; the matmul is too small to fill the card otherwise).
+    n_tile = max(16, min(tile, d // 16))
+    x1 = call(functools.partial(_out_kernel, gate_row=shift_row + 2, tile=tile, n_tile=n_tile), (b, d // n_tile),
+              [attn, x_BTD, plan_BMD, w(sa["out"]), bias(sa["out"])], [True, True, True, False, False],
+              jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
+    n2 = norm_ops("norm2")
+    ops = [x1, plan_BMD, *n2, w(params["linear1"]), bias(params["linear1"])]
+    hid = call(functools.partial(_mlp_in_kernel, row=shift_row + 3, has_norm=bool(n2), dtype=dtype, tile=tile),
+               (b, ffn_w // tile), ops, [True, True] + [False] * (len(ops) - 2),
+               jax.ShapeDtypeStruct((b, tp, ffn_w), dtype), num_warps=4)
+    return call(functools.partial(_out_kernel, gate_row=shift_row + 5, tile=tile, n_tile=n_tile), (b, d // n_tile),
+                [hid, x1, plan_BMD, w(params["linear2"]), bias(params["linear2"])],
+                [True, True, True, False, False], jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
