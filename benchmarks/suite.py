@@ -562,8 +562,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                   lat("lat_b1_precast", 1, "bf16", "plan, params cast to bf16 once (inference_params)",
                                       precast=True, profile=20),
                                   # each decoder block as four Pallas kernels (ditjax/fused_decoder.py)
+                                  lat("lat_b1_precast_fused_blocks", 1, "bf16", "plan + params cast once + fused "
+                                      "Pallas decoder blocks", precast=True, fused="blocks", profile=20),
                                   lat("lat_b1_precast_fused", 1, "bf16", "plan + params cast once + fused Pallas "
-                                      "decoder blocks", precast=True, fused=True, profile=20)]}
+                                      "decoder blocks and DDIM step", precast=True, fused=True, profile=20)]}
     if "train" in groups:
         first += [train_main]
         if ref:
@@ -614,7 +616,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                    lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan (default)"),
                    lat("lat_bN_bf16_precast", sc["lat_batch"], "bf16", "plan + params cast once", precast=True),
                    lat("lat_bN_bf16_precast_fused", sc["lat_batch"], "bf16",
-                       "plan + params cast once + fused Pallas decoder blocks", precast=True, fused=True)]
+                       "plan + params cast once + fused Pallas blocks and step", precast=True, fused=True)]
         if ref:
             second.append(C("lat_ref", me, dict(kind="latency_ref", reference=ref, batches=[1, sc["lat_batch"]],
                                                 modes=["f32", "bf16"]), mem=0.06))
@@ -637,7 +639,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         first += [lat_b1["lat_b1_default"], lat_b1["lat_b1_plain"], lat_b1["lat_b1_unroll"], lat_b1["lat_b1_vmapcams"],
                   lat_b1["lat_b1_precast"], lat_b1["lat_b1_precast_fused"],
                   lat("lat_b1_precast_fused_unroll_graphs", 1, "bf16",
-                      "plan + params cast once + fused Pallas decoder blocks + unroll, command buffers incl. WHILE",
+                      "plan + params cast once + fused blocks and step + unroll, command buffers incl. WHILE",
                       env=graphs, unroll=True, precast=True, fused=True, profile=20),
                   lat("lat_b1_graphs", 1, "bf16", "plan, command buffers incl. WHILE", env=graphs),
                   lat("lat_b1_unroll_vmap_graphs", 1, "bf16",
@@ -683,7 +685,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                           f"plan + Triton GEMMs with fusions, one rollout query of {n_query} worlds", mem=0.3,
                           iters=10, env=TRITON_ANY, profile=3))
         second.append(lat(f"roll_query_{n_query}_fused", n_query, "bf16",
-                          f"plan + fused Pallas decoder blocks, one rollout query of {n_query} worlds", mem=0.3,
+                          f"plan + fused Pallas blocks and step, one rollout query of {n_query} worlds", mem=0.3,
                           iters=10, fused=True, profile=3))
         extras.append(lat(f"roll_query_{n_query}_cudnn", n_query, "bf16",
                           f"plan + cuDNN attention, one rollout query of {n_query} worlds", mem=0.3, iters=10,

@@ -74,6 +74,11 @@ def ddim_timesteps(num_train_timesteps: int, num_steps: int) -> np.ndarray:
     return (np.arange(0, num_steps) * ratio).round()[::-1].astype(np.int32)
 
 
+def ddim_prev_timesteps(num_train_timesteps: int, num_steps: int) -> np.ndarray:
+    """The timestep after each of `ddim_timesteps` (diffusers: t - T // K; the last one is negative)."""
+    return (ddim_timesteps(num_train_timesteps, num_steps) - num_train_timesteps // num_steps).astype(np.int32)
+
+
 def ddim_step(schedule: Schedule, x_t, eps, t, t_prev, *, clip: float | None = 1.0):
     """One deterministic (eta=0) DDIM update x_t -> x_{t_prev} from predicted noise `eps`.
 
@@ -99,8 +104,7 @@ def ddim_sample(eps_fn: Callable, schedule: Schedule, x_T, key, *, steps: int, c
     unroll: passed to `lax.scan` (True: a straight-line program, no device loop). Returns x_0.
     """
     T = schedule.num_timesteps
-    ts = ddim_timesteps(T, steps)
-    ts_prev = ts - T // steps  # diffusers: prev_timestep = t - T // K; the last one is negative
+    ts, ts_prev = ddim_timesteps(T, steps), ddim_prev_timesteps(T, steps)
     batch = x_T.shape[0]
 
     def body(carry, xs):

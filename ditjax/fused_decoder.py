@@ -166,10 +166,7 @@ def _mlp_in_kernel(x_ref, plan_ref, *refs, row, has_norm, dtype, tile):
         return acc + _dot(xm, w_ref[pl_ds(c * tile, tile), ns])
     y = lax.fori_loop(0, width // tile, body, jnp.zeros((rows, tile), jnp.float32))
     y = (y + b_ref[ns].astype(jnp.float32)[None]).astype(dtype).astype(jnp.float32)
-    # gelu with the tanh approximation (nn.gelu_tanh), written out: tanh via exp lowers everywhere.
-    u = math.sqrt(2.0 / math.pi) * (y + 0.044715 * y * y * y)
-    tanh_u = 1.0 - 2.0 / (jnp.exp(2.0 * u) + 1.0)
-    h_ref[:, ns] = (0.5 * y * (1.0 + tanh_u)).astype(h_ref.dtype)
+    h_ref[:, ns] = _gelu_tanh(y).astype(h_ref.dtype)
 
 
 # Pallas names are bound lazily, so importing ditjax never requires Pallas.
@@ -260,3 +257,131 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
     return call(functools.partial(_out_kernel, gate_row=shift_row + 5, tile=tile, n_tile=n_tile), (b, d // n_tile),
                 [hid, x1, plan_BMD, w(params["linear2"]), bias(params["linear2"])],
                 [True, True, True, False, False], jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
+
+
+# ----------------------------------------------------------------------------------------------- the DDIM step
+# Between two passes through the blocks, the XLA path runs about ten more kernels: the output head (modulate,
+# linear), the DDIM update, the next step's action tokens (linear, GELU, linear, positions) and the padding.
+# `_step_kernel` is all of them: the head and the update are recomputed by each program (a [Tp, d] x [d, A]
+# matmul), which then writes its column tile of the next tokens; program 0 also writes the new x.
+
+def _step_kernel(h_ref, plan_ref, x_ref, coef_ref, k_ref, lw_ref, lb_ref, w1_ref, b1_ref, w2_ref, b2_ref,
+                 pos_ref, x_out_ref, tok_ref, *, tile, n_tile, dtype, clip):
+    j = pl_program_id(1)
+    rows, width = h_ref.shape
+    a_pad = x_ref.shape[1]
+
+    def head_body(c, acc):  # final_apply: (h * scale + shift) @ W + b, the modulation in the compute dtype
+        sl = pl_ds(c * tile, tile)
+        hm = (h_ref[:, sl].astype(jnp.float32) * plan_ref[-1, sl].astype(jnp.float32)[None]).astype(dtype)
+        hm = (hm.astype(jnp.float32) + plan_ref[-2, sl].astype(jnp.float32)[None]).astype(dtype)
+        return acc + _dot(hm, lw_ref[sl, :])
+    eps = lax.fori_loop(0, width // tile, head_body, jnp.zeros((rows, a_pad), jnp.float32))
+    eps = (eps + lb_ref[...].astype(jnp.float32)[None]).astype(dtype).astype(jnp.float32)
+    # this step's [sqrt(abar_t), sqrt(1 - abar_t), sqrt(abar_prev), sqrt(1 - abar_prev)] (diffusion.ddim_step)
+    row = coef_ref[k_ref[0], :]
+    lane = lax.broadcasted_iota(jnp.int32, row.shape, 0)
+    c = [jnp.sum(jnp.where(lane == i, row, 0.0)) for i in range(4)]
+    x0 = (x_ref[...] - c[1] * eps) / c[0]
+    if clip is not None:
+        x0 = jnp.clip(x0, -clip, clip)
+    x_new = c[2] * x0 + c[3] * eps
+
+    @pl_when(j == 0)
+    def _():
+        x_out_ref[...] = x_new
+
+    # dit._action_tokens of x_new: fc2(gelu(fc1(x))) + dec_pos, for this program's columns
+    g = _dot(x_new.astype(dtype), w1_ref[...]) + b1_ref[...].astype(jnp.float32)[None]
+    g = _gelu_tanh(g.astype(dtype).astype(jnp.float32)).astype(dtype)
+    js = pl_ds(j * n_tile, n_tile)
+    t = (_dot(g, w2_ref[:, js]) + b2_ref[js].astype(jnp.float32)[None]).astype(dtype).astype(jnp.float32)
+    tok_ref[:, js] = (t + pos_ref[:, js].astype(jnp.float32)).astype(tok_ref.dtype)
+
+
+def _gelu_tanh(y):
+    """nn.gelu_tanh in f32, with tanh written through exp (lowers everywhere)."""
+    u = math.sqrt(2.0 / math.pi) * (y + 0.044715 * y * y * y)
+    return 0.5 * y * (2.0 - 2.0 / (jnp.exp(2.0 * u) + 1.0))
+
+
+def pl_when(cond):
+    from jax.experimental import pallas as pl
+    return pl.when(cond)
+
+
+def _pad_to(a, shape):
+    return jnp.pad(a, [(0, s - n) for n, s in zip(a.shape, shape)])
+
+
+def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, clip: float | None = 1.0,
+                unroll: int | bool = 1, interpret: bool | None = None):
+    """Deterministic DDIM over the fused blocks and `_step_kernel`: per step 4 kernels per block plus one.
+
+    net: the noise network's params (`ac_proj`, `dec_pos`, `decoder`, `eps_out`); plan_KBMD: `dit.decode_plan`
+    for the descending timesteps ts (ts_prev: the step after each, negative at the end). Same numbers as
+    `diffusion.ddim_sample` over `dit.decode_planned`, up to float round-off. Returns x_0 [B, T, A] in f32.
+    """
+    if interpret is None:
+        def run(interp):
+            return ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, heads=heads, clip=clip,
+                               unroll=unroll, interpret=interp)
+        return lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
+    from ditjax.dit import _action_tokens
+    dtype = plan_KBMD.dtype
+    b, t, a = x_T_BTA.shape
+    d = net["dec_pos"].shape[1]
+    tp, a_pad = padded_tokens(t), padded_tokens(a)
+    tile = pick_tile(d, net["decoder"][0]["linear1"]["w"].shape[1])
+    n_tile = max(16, min(tile, d // 16))
+    # the small action-side weights padded once: zero rows/columns keep the padded action lanes at exactly 0
+    fc1, fc2, lin = net["ac_proj"]["fc1"], net["ac_proj"]["fc2"], net["eps_out"]["linear"]
+    w1, b1 = _pad_to(fc1["w"].astype(dtype), (a_pad, a_pad)), _pad_to(fc1["b"].astype(dtype), (a_pad,))
+    w2, b2 = _pad_to(fc2["w"].astype(dtype), (a_pad, d)), fc2["b"].astype(dtype)
+    lw, lb = _pad_to(lin["w"].astype(dtype), (d, a_pad)), _pad_to(lin["b"].astype(dtype), (a_pad,))
+    pos = _pad_to(net["dec_pos"].astype(dtype), (tp, d))
+    abar = schedule.alphas_cumprod
+    ts, ts_prev = jnp.asarray(ts), jnp.asarray(ts_prev)
+    abar_t = abar[ts]
+    abar_prev = jnp.where(ts_prev >= 0, abar[jnp.maximum(ts_prev, 0)], 1.0)
+    coef = _pad_to(jnp.stack([jnp.sqrt(abar_t), jnp.sqrt(1.0 - abar_t), jnp.sqrt(abar_prev),
+                              jnp.sqrt(1.0 - abar_prev)], axis=1).astype(jnp.float32), (ts.shape[0], 16))
+    n_mod = 6
+    step_call = _step_call(b, tp, d, a_pad, tile, n_tile, dtype, clip, interpret)
+
+    def body(carry, xs):
+        x, tok = carry
+        plan_k, k = xs
+        h = tok
+        for i, p in enumerate(net["decoder"]):
+            h = adaln_block(p, h, plan_k, n_mod * i, heads=heads, t_valid=t, tile=tile, interpret=interpret)
+        x, tok = step_call(h, plan_k, x, coef, k[None], lw, lb, w1, b1, w2, b2, pos)
+        return (x, tok), None
+
+    x0 = _pad_to(x_T_BTA.astype(jnp.float32), (b, tp, a_pad))
+    tok0 = _pad_to(_action_tokens(net, x_T_BTA, dtype), (b, tp, d))
+    ks = jnp.arange(ts.shape[0], dtype=jnp.int32)
+    (x, _), _ = lax.scan(body, (x0, tok0), (plan_KBMD, ks), unroll=unroll)
+    return x[:, :t, :a]
+
+
+def _step_call(b, tp, d, a_pad, tile, n_tile, dtype, clip, interpret):
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plgpu
+
+    def whole(shape):
+        return pl.BlockSpec(shape, lambda i, j, _n=len(shape): (0,) * _n)
+
+    def per_row(shape):
+        return pl.BlockSpec((None, *shape[1:]), lambda i, j, _n=len(shape): (i,) + (0,) * (_n - 1))
+
+    def call(h, plan, x, coef, k, lw, lb, w1, b1, w2, b2, pos):
+        ops = (h, plan, x, coef, k, lw, lb, w1, b1, w2, b2, pos)
+        specs = [per_row(h.shape), per_row(plan.shape), per_row(x.shape)] + [whole(o.shape) for o in ops[3:]]
+        out_shape = (jax.ShapeDtypeStruct((b, tp, a_pad), jnp.float32), jax.ShapeDtypeStruct((b, tp, d), dtype))
+        return pl.pallas_call(
+            functools.partial(_step_kernel, tile=tile, n_tile=n_tile, dtype=dtype, clip=clip),
+            out_shape=out_shape, grid=(b, d // n_tile), in_specs=specs,
+            out_specs=(per_row(out_shape[0].shape), per_row(out_shape[1].shape)),
+            compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=2), interpret=interpret)(*ops)
+    return call

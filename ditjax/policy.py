@@ -362,7 +362,7 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
         return value, metrics
 
     def sample(params, obs, key, *, steps: int | None = None, plan: bool = True, unroll: int | bool = 1,
-               vmap_cameras: bool | None = None, fused: bool = False):
+               vmap_cameras: bool | None = None, fused: bool | str = False):
         """Action chunk [B, chunk, A] (normalised) by K deterministic DDIM steps.
 
         The encoder runs once. plan=True (adaLN decoders) computes every block's modulation for all K steps
@@ -370,11 +370,15 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
         K steps one straight-line program (longer compiles; no measured gain yet, see benchmarks/NOTES.md);
         vmap_cameras: see `obs_encoder_apply`; None (default) vmaps at batch 1 only, where it measured faster
         (H200: 6.79 against 7.36 ms p50, benchmarks/RESULTS.md) and leaves larger batches, where grouped
-        convolutions are unmeasured, to one tokenizer call per camera. fused=True (needs plan) runs each
-        decoder block as four Pallas kernels instead of about fifteen XLA ones (`fused_decoder`; off the GPU it
-        runs in Pallas' interpreter, slowly). All keep the numbers of the plain loop (float round-off aside).
+        convolutions are unmeasured, to one tokenizer call per camera. fused (needs plan): "blocks" runs each
+        decoder block as four Pallas kernels instead of about fifteen XLA ones, True also the output head, the
+        DDIM update and the next step's action tokens as one more (`fused_decoder`; lowered for anything but
+        CUDA they run in Pallas' interpreter, slowly). All keep the numbers of the plain loop (float round-off
+        aside).
         """
         n = check_obs(cfg, obs, "obs")
+        if fused not in (False, True, "blocks"):
+            raise ValueError(f"sample: fused must be False, True or 'blocks', got {fused!r}")
         if fused:
             if not (plan and cfg.decoder in dit.PLANNED_DECODERS):
                 raise ValueError(f"sample(fused=True) needs plan=True and an adaLN decoder "
@@ -390,11 +394,15 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
         enc = dit.encode(net, obs_encoder_apply(p, cfg, obs, dtype=dtype, vmap_cameras=vmap_cameras), cfg)
         x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)
         if plan and cfg.decoder in dit.PLANNED_DECODERS:
-            ts = jnp.asarray(diffusion.ddim_timesteps(cfg.train_timesteps, steps))
+            ts_np = diffusion.ddim_timesteps(cfg.train_timesteps, steps)
+            per_step = dit.decode_plan(net, enc, jnp.asarray(ts_np), cfg)
+            if fused is True:
+                return fused_decoder.ddim_sample(net, per_step, x_T, schedule, ts_np,
+                                                 diffusion.ddim_prev_timesteps(cfg.train_timesteps, steps),
+                                                 heads=cfg.heads, unroll=unroll)
             return diffusion.ddim_sample(lambda x, t_B, _k, plan_k: dit.decode_planned(net, x, plan_k, cfg,
-                                                                                         fused=fused),
-                                         schedule, x_T, k_steps, steps=steps, unroll=unroll,
-                                         per_step=dit.decode_plan(net, enc, ts, cfg))
+                                                                                         fused=bool(fused)),
+                                         schedule, x_T, k_steps, steps=steps, unroll=unroll, per_step=per_step)
         return diffusion.ddim_sample(lambda x, t_B, _k: dit.decode(net, x, t_B, enc, cfg), schedule, x_T, k_steps,
                                      steps=steps, unroll=unroll)
 

@@ -1,4 +1,4 @@
-"""The Pallas decoder block (ditjax/fused_decoder.py) against the XLA block, in Pallas' interpreter on the CPU,
+"""The Pallas decoder block and DDIM step (ditjax/fused_decoder.py) against the XLA ones, in Pallas' interpreter on the CPU,
 and its lowering to Triton for the GPU (traced and lowered here, compiled only on a GPU)."""
 
 import jax
@@ -100,10 +100,11 @@ def test_sample_fused_equals_sample():
            "proprio": rng.normal(size=(2, CFG.proprio_dim)).astype(np.float32)}
     key = jax.random.key(1)
     plain = jax.jit(policy.sample)(params, obs, key)
-    fused = jax.jit(lambda p, o, k: policy.sample(p, o, k, fused=True))(params, obs, key)
     # most values lie inside DDIM's clip at +-1, so agreement is not two arrays of clipped ones
     assert np.mean(np.abs(np.asarray(plain)) < 0.999) > 0.5
-    np.testing.assert_allclose(np.asarray(fused), np.asarray(plain), atol=2e-6)
+    for fused in ("blocks", True):
+        out = jax.jit(lambda p, o, k: policy.sample(p, o, k, fused=fused))(params, obs, key)
+        np.testing.assert_allclose(np.asarray(out), np.asarray(plain), atol=2e-6, err_msg=f"fused={fused}")
 
 
 def test_sample_fused_refuses_what_it_cannot_run():
@@ -111,6 +112,8 @@ def test_sample_fused_refuses_what_it_cannot_run():
     params = jax.eval_shape(policy.init, jax.random.key(0))
     obs = {"images": {"top": jax.ShapeDtypeStruct((1, *CFG.image_size, 3), jnp.uint8)},
            "proprio": jax.ShapeDtypeStruct((1, CFG.proprio_dim), jnp.float32)}
+    with pytest.raises(ValueError, match="fused must be False, True or 'blocks'"):
+        jax.eval_shape(lambda p, o: policy.sample(p, o, jax.random.key(0), fused="all"), params, obs)
     with pytest.raises(ValueError, match="needs plan=True"):
         jax.eval_shape(lambda p, o: policy.sample(p, o, jax.random.key(0), plan=False, fused=True), params, obs)
     narrow = ditjax.make_policy(PolicyConfig.preset("tiny", cameras=("top",)))  # width 32, 4 heads of 8
@@ -120,7 +123,8 @@ def test_sample_fused_refuses_what_it_cannot_run():
 
 
 def test_dit_release_sample_lowers_to_triton_for_cuda():
-    """The whole batch-1 call of the release policy lowers for CUDA with 4 Triton kernels per decoder block."""
+    """The whole batch-1 call of the release policy lowers for CUDA with 4 Triton kernels per decoder block
+    (and one for the head, the DDIM update and the next tokens when all is fused)."""
     cfg = PolicyConfig.preset("dit_release", cameras=("cam_high", "cam_low", "cam_right_wrist"), image_size=(224, 224),
                               proprio_dim=14, action_dim=14, compute_dtype="bfloat16")
     policy = ditjax.make_policy(cfg)
@@ -132,4 +136,5 @@ def test_dit_release_sample_lowers_to_triton_for_cuda():
         fn = jax.jit(lambda p, o, k: policy.sample(p, o, k, fused=fused))
         return fn.trace(params, obs, jax.random.key(1)).lower(lowering_platforms=("cuda",)).as_text()
     assert lowered(False).count("xla.gpu.triton") == 0
-    assert lowered(True).count("xla.gpu.triton") == 4 * cfg.dec_layers
+    assert lowered("blocks").count("xla.gpu.triton") == 4 * cfg.dec_layers
+    assert lowered(True).count("xla.gpu.triton") == 4 * cfg.dec_layers + 1
