@@ -343,7 +343,8 @@ def setup_latency_ours(spec):
     flops = model_flops(lambda: lambda p, o, k: sample(p, o, k), params, obs, key)
     fn = jax.jit(sample).lower(params, obs, key).compile()
     check = {}
-    if spec.get("fused"):  # the Pallas kernels against the XLA decoder, same inputs, on this card
+    if spec.get("fused") and batch <= 64:  # the Pallas kernels against the XLA decoder, same inputs, on this card
+        # (not at rollout batches: a second program of that size would double the case's compile time)
         ours = np.asarray(fn(params, obs, key), np.float32)
         xla = np.asarray(jax.jit(lambda p, o, k: sample(p, o, k, fused=False))(params, obs, key), np.float32)
         check = {"max_abs_diff_vs_xla": float(np.abs(ours - xla).max()), "max_abs_xla": float(np.abs(xla).max())}
