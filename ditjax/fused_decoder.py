@@ -271,10 +271,12 @@ def _step_kernel(h_ref, plan_ref, x_ref, coef_ref, k_ref, lw_ref, lb_ref, w1_ref
     rows, width = h_ref.shape
     a_pad = x_ref.shape[1]
 
+    shift_row = plan_ref.shape[0] - 2  # the plan's last two rows: the head's shift, then its scale
+
     def head_body(c, acc):  # final_apply: (h * scale + shift) @ W + b, the modulation in the compute dtype
         sl = pl_ds(c * tile, tile)
-        hm = (h_ref[:, sl].astype(jnp.float32) * plan_ref[-1, sl].astype(jnp.float32)[None]).astype(dtype)
-        hm = (hm.astype(jnp.float32) + plan_ref[-2, sl].astype(jnp.float32)[None]).astype(dtype)
+        hm = (h_ref[:, sl].astype(jnp.float32) * plan_ref[shift_row + 1, sl].astype(jnp.float32)[None]).astype(dtype)
+        hm = (hm.astype(jnp.float32) + plan_ref[shift_row, sl].astype(jnp.float32)[None]).astype(dtype)
         return acc + _dot(hm, lw_ref[sl, :])
     eps = lax.fori_loop(0, width // tile, head_body, jnp.zeros((rows, a_pad), jnp.float32))
     eps = (eps + lb_ref[...].astype(jnp.float32)[None]).astype(dtype).astype(jnp.float32)
