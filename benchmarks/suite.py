@@ -426,7 +426,9 @@ def _rollout_program(spec):
                                      compute_dtype="bfloat16")
     policy = ditjax.make_policy(cfg)
     params = jax.jit(policy.init)(jax.random.PRNGKey(0))
-    fn = jax.jit(lambda p, k: rollout(policy, p, env, k, steps=steps, query_every=spec["q"])["success"])
+    opts = {"fused": spec["fused"]} if spec.get("fused") else None
+    fn = jax.jit(lambda p, k: rollout(policy, p, env, k, steps=steps, query_every=spec["q"],
+                                      sample_options=opts)["success"])
     return fn.lower(params, keys).compile(), (params, keys)
 
 
@@ -674,6 +676,11 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
             for q in (1, 10):
                 second.append(C(f"roll_policy_{n}_q{q}", me, dict(kind="rollout", modes=[
                     mode(f"physics+render+policy q={q}", n, mode="policy", q=q)]), mem=0.3 if n >= 1024 else 0.05))
+        n_most = max(sc["worlds"])
+        for q in (1, 10):  # the same at the most worlds with the fused Pallas decoder (ditjax/fused_decoder.py)
+            second.append(C(f"roll_policy_{n_most}_q{q}_fused", me, dict(kind="rollout", modes=[
+                mode(f"physics+render+policy q={q}, fused decoder", n_most, mode="policy", q=q, fused=True)]),
+                mem=0.3))
         # 4096 worlds with the policy, alone on the card: a query's ResNet activations are tens of GB
         if big not in sc["worlds"]:
             second.append(C(f"roll_policy_{big}_q10", me, dict(kind="rollout", modes=[

@@ -87,7 +87,7 @@ def _where_tree(mask_B, new, old):
 
 def rollout(policy, params, env, keys, *, steps: int | None = None, query_every: int = 1, ensemble: str = "exp",
             ensemble_m: float = 0.01, stats: dict | None = None, goal_table=None, frames: int = 0,
-            sample_steps: int | None = None):
+            sample_steps: int | None = None, sample_options: dict | None = None):
     """Run `len(keys)` episodes of `env` under `policy`; returns a dict of per-episode results.
 
     stats: {"proprio": NormStats, "actions": NormStats} from the checkpoint (None: identity).
@@ -96,6 +96,7 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         "proprio": f32[T, F, P], "action": f32[T, F, A]} (observation before, and action executed at, each step).
     Results: success f32[B] (kept from the step an episode ends), progress f32[B] (max over the episode),
     length int32[B], diverged bool[B], and "frames" if asked.
+    sample_options: extra keywords for every `policy.sample` call (e.g. {"fused": True}, a speed option).
     """
     if ensemble not in ENSEMBLES:
         raise ValueError(f"ensemble={ensemble!r}: expected one of {ENSEMBLES}")
@@ -127,7 +128,7 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         # Steps run without cameras; the worlds are rendered only here, when the policy looks.
         env_state = jax.vmap(env.observe)(carry.env_state)
         carry = dataclasses.replace(carry, env_state=env_state)
-        chunk = policy.sample(params, observe(env_state), key, steps=sample_steps)
+        chunk = policy.sample(params, observe(env_state), key, steps=sample_steps, **(sample_options or {}))
         if stats is not None:
             chunk = unnormalize(stats["actions"], chunk)
         ens = jax.vmap(ensemble_add)(carry.ens, chunk) if ensemble == "exp" else carry.ens

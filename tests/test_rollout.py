@@ -121,6 +121,20 @@ def test_bad_rollout_arguments(tiny):
         rollout(policy, None, env, keys, query_every=100)
 
 
+def test_sample_options_reach_every_query(env):
+    seen = []
+
+    def sample(params, obs, key, *, steps=None, fused=False):
+        seen.append(fused)
+        return jnp.zeros((obs["proprio"].shape[0], 8, env.action_dim))
+    policy = ditjax.Policy(cfg=_Cfg((), 8, env.action_dim), init=None, loss=None, sample=sample)
+    keys = jax.random.split(jax.random.PRNGKey(0), 2)
+    jax.eval_shape(lambda k: rollout(policy, None, env, k, steps=4, sample_options={"fused": True}), keys)
+    assert seen and all(f is True for f in seen)
+    with pytest.raises(TypeError, match="unexpected keyword"):
+        jax.eval_shape(lambda k: rollout(policy, None, env, k, steps=4, sample_options={"fuse": True}), keys)
+
+
 def test_wilson_interval_and_summary():
     lo, hi = ev.wilson_interval(45, 50)
     assert 0.78 < lo < 0.79 and 0.95 < hi < 0.96  # textbook values for 45/50: [0.786, 0.957]
