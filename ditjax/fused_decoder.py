@@ -1,4 +1,4 @@
-"""The adaLN decoder block at sampling time as four Pallas (Triton) kernels instead of about fifteen XLA ones.
+"""The adaLN decoder at sampling time as Pallas (Triton) kernels: four per block instead of about fifteen.
 
 At batch 1 a policy call is launch-bound: about 1,200 kernels of 2-3 us each, 450 of them GEMMs and about
 600 elementwise fusions around them (benchmarks/NOTES.md, latency). This block is one kernel per dependent
@@ -6,9 +6,12 @@ matmul stage, with the layer norms, modulations, bias, GELU, gates and residuals
 
 1. `_attn_kernel`, grid (B, heads): LayerNorm 1, shift/scale, the head's q/k/v projections, softmax attention
    over the valid tokens; writes the head's [T, dh] slice of the attention output.
-2. `_out_kernel`, grid (B, D / tile): the output projection, its gate and the residual add.
+2. `_out_kernel`, grid (B, D / n_tile): the output projection, its gate and the residual add.
 3. `_mlp_in_kernel`, grid (B, ffn / tile): LayerNorm 2, shift/scale, linear1 and GELU.
-4. `_mlp_out_kernel`, grid (B, D / tile): linear2, its gate and the residual add.
+4. `_out_kernel` again, for linear2, its gate and the residual add.
+
+`ddim_sample` runs the whole denoising loop on them, with `_step_kernel` as the fifth kind: the output head,
+the DDIM update and the next step's action tokens in one kernel, so a DDIM step is 4 x blocks + 1 kernels.
 
 Eval mode only (no dropout), for the planned decoders (`dit.decode_planned`): the six modulation vectors come
 from the sampling plan. Tokens are padded to a power of two (Triton's tile rule); padded keys are masked out
