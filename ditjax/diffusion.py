@@ -79,6 +79,12 @@ def ddim_prev_timesteps(num_train_timesteps: int, num_steps: int) -> np.ndarray:
     return (ddim_timesteps(num_train_timesteps, num_steps) - num_train_timesteps // num_steps).astype(np.int32)
 
 
+def ddim_alpha_bars(schedule: Schedule, t, t_prev):
+    """(alpha_bar at t, alpha_bar at t_prev), with alpha_bar = 1 where t_prev < 0 (set_alpha_to_one)."""
+    abar = schedule.alphas_cumprod
+    return abar[t], jnp.where(t_prev >= 0, abar[jnp.maximum(t_prev, 0)], 1.0)
+
+
 def ddim_step(schedule: Schedule, x_t, eps, t, t_prev, *, clip: float | None = 1.0):
     """One deterministic (eta=0) DDIM update x_t -> x_{t_prev} from predicted noise `eps`.
 
@@ -86,8 +92,7 @@ def ddim_step(schedule: Schedule, x_t, eps, t, t_prev, *, clip: float | None = 1
     (set_alpha_to_one). The predicted x0 is clipped to [-clip, clip] (clip_sample) but eps is not re-derived
     from it (diffusers' default use_clipped_model_output=False).
     """
-    abar_t = schedule.alphas_cumprod[t]
-    abar_prev = jnp.where(t_prev >= 0, schedule.alphas_cumprod[jnp.maximum(t_prev, 0)], 1.0)
+    abar_t, abar_prev = ddim_alpha_bars(schedule, t, t_prev)
     x_t32, eps32 = x_t.astype(jnp.float32), eps.astype(jnp.float32)
     x0 = (x_t32 - jnp.sqrt(1.0 - abar_t) * eps32) / jnp.sqrt(abar_t)
     if clip is not None:

@@ -29,6 +29,9 @@ import jax
 import jax.numpy as jnp
 from jax import lax
 
+from ditjax.diffusion import ddim_alpha_bars
+from ditjax.dit_decoder import MODULATIONS
+
 TILE = 64            # default width of the K and N tiles every kernel loops over
 LN_EPS = 1e-5        # nn.layer_norm's default
 _NEG = -1e30         # softmax mask value for padded keys (finite: exp underflows to exactly 0)
@@ -106,11 +109,7 @@ def _dot(a, b):
 
 
 def _attn_kernel(x_ref, plan_ref, *refs, row, t_valid, dh, has_norm, dtype, tile):
-    if has_norm:
-        nw_ref, nb_ref, *refs = refs
-        norm = (nw_ref, nb_ref)
-    else:
-        norm = None
+    norm, refs = _norm_refs(refs, has_norm)
     wq_ref, bq_ref, wk_ref, bk_ref, wv_ref, bv_ref, o_ref = refs
     h = pl_program_id(1)
     hs = pl_ds(h * dh, dh)
@@ -153,11 +152,7 @@ def _out_kernel(a_ref, x_ref, plan_ref, w_ref, b_ref, out_ref, *, gate_row, tile
 
 
 def _mlp_in_kernel(x_ref, plan_ref, *refs, row, has_norm, dtype, tile):
-    if has_norm:
-        nw_ref, nb_ref, *refs = refs
-        norm = (nw_ref, nb_ref)
-    else:
-        norm = None
+    norm, refs = _norm_refs(refs, has_norm)
     w_ref, b_ref, h_ref = refs
     n = pl_program_id(1)
     ns = pl_ds(n * tile, tile)
@@ -186,20 +181,36 @@ def pl_program_id(axis):
 # ----------------------------------------------------------------------------------------------- the block
 
 def _call(kernel, grid, operands, batched, out, *, interpret, num_warps):
-    """pallas_call with one program per (batch row, grid[1] index); `batched[i]`: operand i has a batch axis."""
+    """pallas_call with one program per (batch row, grid[1] index); `batched[i]`: operand i has a batch axis.
+
+    out: one ShapeDtypeStruct or a tuple of them, each with a batch axis (a program sees its batch row)."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plgpu
 
-    def spec(x, has_batch):
+    def spec(x, has_batch=True):
         if has_batch:
-            return pl.BlockSpec((None, *x.shape[1:]), lambda b, j, _n=x.ndim: (b,) + (0,) * (_n - 1))
-        return pl.BlockSpec(x.shape, lambda b, j, _n=x.ndim: (0,) * _n)
+            return pl.BlockSpec((None, *x.shape[1:]), lambda b, j, _n=len(x.shape): (b,) + (0,) * (_n - 1))
+        return pl.BlockSpec(x.shape, lambda b, j, _n=len(x.shape): (0,) * _n)
     return pl.pallas_call(
         kernel, out_shape=out, grid=grid,
         in_specs=[spec(x, bt) for x, bt in zip(operands, batched)],
-        out_specs=pl.BlockSpec((None, *out.shape[1:]), lambda b, j: (b, 0, 0)),
+        out_specs=tuple(spec(o) for o in out) if isinstance(out, tuple) else spec(out),
         compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=2),
         interpret=interpret)(*operands)
+
+
+def _out_tile(tile: int, d: int) -> int:
+    """Column tile of the kernels that write width d: narrower than `tile`, so that d = 512 still spreads over
+    16 programs (each reads its whole [Tp, K] input; the matmul is too small to fill the card otherwise)."""
+    return max(16, min(tile, d // 16))
+
+
+def _norm_refs(refs, has_norm):
+    """Split a kernel's refs into the LayerNorm's (scale, bias) refs, or None, and the rest."""
+    if has_norm:
+        nw_ref, nb_ref, *rest = refs
+        return (nw_ref, nb_ref), rest
+    return None, list(refs)
 
 
 def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid: int, tile: int | None = None,
@@ -246,9 +257,7 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
                                   dtype=dtype, tile=tile),
                 (b, heads), ops, [True, True] + [False] * (len(ops) - 2),
                 jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=8)
-    # The two projections back to width d get narrower column tiles, so that d = 512 still spreads over 16
-    # programs (each reads the whole [Tp, K] input; the matmul is too small to fill the card otherwise).
-    n_tile = max(16, min(tile, d // 16))
+    n_tile = _out_tile(tile, d)
     x1 = call(functools.partial(_out_kernel, gate_row=shift_row + 2, tile=tile, n_tile=n_tile), (b, d // n_tile),
               [attn, x_BTD, plan_BMD, w(sa["out"]), bias(sa["out"])], [True, True, True, False, False],
               jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
@@ -332,27 +341,26 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
             return ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, heads=heads, clip=clip,
                                unroll=unroll, interpret=interp)
         return lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
-    from ditjax.dit import _action_tokens
+    from ditjax.dit import _action_tokens  # dit imports this module
     dtype = plan_KBMD.dtype
     b, t, a = x_T_BTA.shape
     d = net["dec_pos"].shape[1]
     tp, a_pad = padded_tokens(t), padded_tokens(a)
     tile = pick_tile(d, net["decoder"][0]["linear1"]["w"].shape[1])
-    n_tile = max(16, min(tile, d // 16))
+    n_tile = _out_tile(tile, d)
     # the small action-side weights padded once: zero rows/columns keep the padded action lanes at exactly 0
     fc1, fc2, lin = net["ac_proj"]["fc1"], net["ac_proj"]["fc2"], net["eps_out"]["linear"]
     w1, b1 = _pad_to(fc1["w"].astype(dtype), (a_pad, a_pad)), _pad_to(fc1["b"].astype(dtype), (a_pad,))
     w2, b2 = _pad_to(fc2["w"].astype(dtype), (a_pad, d)), fc2["b"].astype(dtype)
     lw, lb = _pad_to(lin["w"].astype(dtype), (d, a_pad)), _pad_to(lin["b"].astype(dtype), (a_pad,))
     pos = _pad_to(net["dec_pos"].astype(dtype), (tp, d))
-    abar = schedule.alphas_cumprod
     ts, ts_prev = jnp.asarray(ts), jnp.asarray(ts_prev)
-    abar_t = abar[ts]
-    abar_prev = jnp.where(ts_prev >= 0, abar[jnp.maximum(ts_prev, 0)], 1.0)
+    abar_t, abar_prev = ddim_alpha_bars(schedule, ts, ts_prev)
     coef = _pad_to(jnp.stack([jnp.sqrt(abar_t), jnp.sqrt(1.0 - abar_t), jnp.sqrt(abar_prev),
                               jnp.sqrt(1.0 - abar_prev)], axis=1).astype(jnp.float32), (ts.shape[0], 16))
-    n_mod = 6
-    step_call = _step_call(b, tp, d, a_pad, tile, n_tile, dtype, clip, interpret)
+    n_mod = len(MODULATIONS)
+    step = functools.partial(_step_kernel, tile=tile, n_tile=n_tile, dtype=dtype, clip=clip)
+    step_out = (jax.ShapeDtypeStruct((b, tp, a_pad), jnp.float32), jax.ShapeDtypeStruct((b, tp, d), dtype))
 
     def body(carry, xs):
         x, tok = carry
@@ -360,7 +368,9 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
         h = tok
         for i, p in enumerate(net["decoder"]):
             h = adaln_block(p, h, plan_k, n_mod * i, heads=heads, t_valid=t, tile=tile, interpret=interpret)
-        x, tok = step_call(h, plan_k, x, coef, k[None], lw, lb, w1, b1, w2, b2, pos)
+        ops = [h, plan_k, x, coef, k[None], lw, lb, w1, b1, w2, b2, pos]
+        x, tok = _call(step, (b, d // n_tile), ops, [True] * 3 + [False] * (len(ops) - 3), step_out,
+                       interpret=interpret, num_warps=4)
         return (x, tok), None
 
     x0 = _pad_to(x_T_BTA.astype(jnp.float32), (b, tp, a_pad))
@@ -369,24 +379,3 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
     (x, _), _ = lax.scan(body, (x0, tok0), (plan_KBMD, ks), unroll=unroll)
     return x[:, :t, :a]
 
-
-def _step_call(b, tp, d, a_pad, tile, n_tile, dtype, clip, interpret):
-    from jax.experimental import pallas as pl
-    from jax.experimental.pallas import triton as plgpu
-
-    def whole(shape):
-        return pl.BlockSpec(shape, lambda i, j, _n=len(shape): (0,) * _n)
-
-    def per_row(shape):
-        return pl.BlockSpec((None, *shape[1:]), lambda i, j, _n=len(shape): (i,) + (0,) * (_n - 1))
-
-    def call(h, plan, x, coef, k, lw, lb, w1, b1, w2, b2, pos):
-        ops = (h, plan, x, coef, k, lw, lb, w1, b1, w2, b2, pos)
-        specs = [per_row(h.shape), per_row(plan.shape), per_row(x.shape)] + [whole(o.shape) for o in ops[3:]]
-        out_shape = (jax.ShapeDtypeStruct((b, tp, a_pad), jnp.float32), jax.ShapeDtypeStruct((b, tp, d), dtype))
-        return pl.pallas_call(
-            functools.partial(_step_kernel, tile=tile, n_tile=n_tile, dtype=dtype, clip=clip),
-            out_shape=out_shape, grid=(b, d // n_tile), in_specs=specs,
-            out_specs=(per_row(out_shape[0].shape), per_row(out_shape[1].shape)),
-            compiler_params=plgpu.CompilerParams(num_warps=4, num_stages=2), interpret=interpret)(*ops)
-    return call

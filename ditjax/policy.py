@@ -381,11 +381,11 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
             raise ValueError(f"sample: fused must be False, True or 'blocks', got {fused!r}")
         if fused:
             if not (plan and cfg.decoder in dit.PLANNED_DECODERS):
-                raise ValueError(f"sample(fused=True) needs plan=True and an adaLN decoder "
+                raise ValueError(f"sample(fused={fused!r}) needs plan=True and an adaLN decoder "
                                  f"{dit.PLANNED_DECODERS}; got plan={plan}, decoder={cfg.decoder!r}")
             why = fused_decoder.unsupported_reason(cfg.d_model, cfg.heads, cfg.ffn_dim)
             if why:
-                raise ValueError(f"sample(fused=True): {why}; pass fused=False")
+                raise ValueError(f"sample(fused={fused!r}): {why}; pass fused=False")
         vmap_cameras = (n == 1) if vmap_cameras is None else bool(vmap_cameras)
         steps = cfg.sample_steps if steps is None else int(steps)
         k_noise, k_steps = jax.random.split(key)
