@@ -65,6 +65,9 @@ def _apply_variant(spec):
         nn.GROUP_NORM_GRADIENT = "custom_vjp"
     if spec.get("attention"):
         nn.ATTENTION_IMPLEMENTATION = spec["attention"]
+    if spec.get("fused_split"):  # the fused decoder's q/k/v as a kernel of its own (five kernels a block)
+        from ditjax import fused_decoder
+        fused_decoder.SPLIT_QKV = True
     if spec.get("stem") == "direct":
         from ditjax import vision
         vision.STEM_SPACE_TO_DEPTH = False
@@ -568,7 +571,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                   lat("lat_b1_precast_fused_blocks", 1, "bf16", "plan + params cast once + fused "
                                       "Pallas decoder blocks", precast=True, fused="blocks", profile=20),
                                   lat("lat_b1_precast_fused", 1, "bf16", "plan + params cast once + fused Pallas "
-                                      "decoder blocks and DDIM step", precast=True, fused=True, profile=20)]}
+                                      "decoder blocks and DDIM step", precast=True, fused=True, profile=20),
+                                  lat("lat_b1_precast_fused_split", 1, "bf16", "plan + params cast once + fused "
+                                      "Pallas decoder (q/k/v its own kernel) and DDIM step", precast=True, fused=True,
+                                      fused_split=True, profile=20)]}
     if "train" in groups:
         first += [train_main]
         if ref:

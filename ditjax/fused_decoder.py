@@ -33,6 +33,8 @@ from ditjax.diffusion import ddim_alpha_bars
 from ditjax.dit_decoder import MODULATIONS
 
 TILE = 64            # default width of the K and N tiles every kernel loops over
+SPLIT_QKV = False    # default layout: q/k/v projections inside the attention kernel (True: a kernel of their own)
+OUT_TILE = None      # default column tile of the kernels that write width D (None: `_out_tile`'s rule)
 LN_EPS = 1e-5        # nn.layer_norm's default
 _NEG = -1e30         # softmax mask value for padded keys (finite: exp underflows to exactly 0)
 
@@ -127,12 +129,26 @@ def _attn_kernel(x_ref, plan_ref, *refs, row, t_valid, dh, has_norm, dtype, tile
     q = (q + bq_ref[hs].astype(jnp.float32)[None]).astype(dtype)
     k = (k + bk_ref[hs].astype(jnp.float32)[None]).astype(dtype)
     v = (v + bv_ref[hs].astype(jnp.float32)[None]).astype(dtype)
+    o_ref[:, hs] = _attend(q, k, v, t_valid).astype(o_ref.dtype)
+
+
+def _attend(q, k, v, t_valid):
+    """softmax(q k^T / sqrt(dh)) v over the first t_valid keys, f32 scores, in v's dtype for the last matmul."""
+    rows, dh = q.shape
     s = lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) / math.sqrt(dh)
     key_ok = lax.broadcasted_iota(jnp.int32, (rows, rows), 1) < t_valid
     s = jnp.where(key_ok, s, _NEG)
     p = jnp.exp(s - s.max(axis=1, keepdims=True))
     p = p / p.sum(axis=1, keepdims=True)
-    o_ref[:, hs] = _dot(p.astype(dtype), v).astype(o_ref.dtype)
+    return _dot(p.astype(v.dtype), v)
+
+
+def _attn_core_kernel(qkv_ref, o_ref, *, t_valid, dh):
+    """The split layout's attention (grid (B, heads)): the head's q, k, v read from the projection's [Tp, 3D]."""
+    h = pl_program_id(1)
+    d = o_ref.shape[1]
+    q, k, v = (qkv_ref[:, pl_ds(j * d + h * dh, dh)] for j in range(3))
+    o_ref[:, pl_ds(h * dh, dh)] = _attend(q, k, v, t_valid).astype(o_ref.dtype)
 
 
 def _out_kernel(a_ref, x_ref, plan_ref, w_ref, b_ref, out_ref, *, gate_row, tile, n_tile):
@@ -151,20 +167,21 @@ def _out_kernel(a_ref, x_ref, plan_ref, w_ref, b_ref, out_ref, *, gate_row, tile
     out_ref[:, ns] = (x_ref[:, ns].astype(jnp.float32) + gated).astype(out_ref.dtype)
 
 
-def _mlp_in_kernel(x_ref, plan_ref, *refs, row, has_norm, dtype, tile):
+def _proj_kernel(x_ref, plan_ref, *refs, row, has_norm, dtype, tile, n_tile, gelu):
+    """LayerNorm + shift/scale, then (x @ W + b) on the program's n_tile output columns, GELU if asked."""
     norm, refs = _norm_refs(refs, has_norm)
     w_ref, b_ref, h_ref = refs
     n = pl_program_id(1)
-    ns = pl_ds(n * tile, tile)
+    ns = pl_ds(n * n_tile, n_tile)
     rows, width = x_ref.shape
     mean, rstd = _ln_stats(x_ref, width, tile)
 
     def body(c, acc):
         xm = _modulated_tile(x_ref, c, tile, mean, rstd, norm, plan_ref, row, dtype)
         return acc + _dot(xm, w_ref[pl_ds(c * tile, tile), ns])
-    y = lax.fori_loop(0, width // tile, body, jnp.zeros((rows, tile), jnp.float32))
-    y = (y + b_ref[ns].astype(jnp.float32)[None]).astype(dtype).astype(jnp.float32)
-    h_ref[:, ns] = _gelu_tanh(y).astype(h_ref.dtype)
+    y = lax.fori_loop(0, width // tile, body, jnp.zeros((rows, n_tile), jnp.float32))
+    y = (y + b_ref[ns].astype(jnp.float32)[None]).astype(dtype)
+    h_ref[:, ns] = (_gelu_tanh(y.astype(jnp.float32)) if gelu else y).astype(h_ref.dtype)
 
 
 # Pallas names are bound lazily, so importing ditjax never requires Pallas.
@@ -199,10 +216,12 @@ def _call(kernel, grid, operands, batched, out, *, interpret, num_warps):
         interpret=interpret)(*operands)
 
 
-def _out_tile(tile: int, d: int) -> int:
-    """Column tile of the kernels that write width d: narrower than `tile`, so that d = 512 still spreads over
-    16 programs (each reads its whole [Tp, K] input; the matmul is too small to fill the card otherwise)."""
-    return max(16, min(tile, d // 16))
+def _out_tile(tile: int, d: int, out_tile: int | None = None) -> int:
+    """Column tile of the kernels that write width d: out_tile, else `OUT_TILE`, else narrower than `tile` so that
+    d = 512 still spreads over 16 programs (each reads its whole [Tp, K] input; the matmul is too small to fill
+    the card otherwise)."""
+    out_tile = OUT_TILE if out_tile is None else out_tile
+    return max(16, min(tile, d // 16)) if out_tile is None else out_tile
 
 
 def _norm_refs(refs, has_norm):
@@ -214,18 +233,23 @@ def _norm_refs(refs, has_norm):
 
 
 def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid: int, tile: int | None = None,
-                interpret: bool | None = None):
+                split_qkv: bool | None = None, out_tile: int | None = None, interpret: bool | None = None):
     """One adaLN decoder block on padded tokens x [B, Tp, D] (Tp = `padded_tokens(t_valid)`).
 
     plan_BMD holds the block's six modulation vectors at rows shift_row .. shift_row + 5 in
     `dit_decoder.MODULATIONS` order (the layout of `dit.decode_plan`). Rows t_valid.. of x are padding: they
-    are never attended to and their outputs are meaningless. interpret=None: Triton when lowered for CUDA, Pallas'
-    interpreter on any other platform.
+    are never attended to and their outputs are meaningless. split_qkv (None: `SPLIT_QKV`): the q/k/v
+    projection as a kernel of its own over 3D / out_tile column tiles, then attention alone (five kernels);
+    params may then carry `self_attn["qkv"]` from `prepare_blocks`. out_tile (None: `OUT_TILE`, else the
+    `_out_tile` rule): column tile of the kernels that write width D. interpret=None: Triton when lowered for
+    CUDA, Pallas' interpreter on any other platform.
     """
     b, tp, d = x_BTD.shape
     ffn_w = params["linear1"]["w"].shape[1]
     tile = pick_tile(d, ffn_w) if tile is None else tile
-    why = unsupported_reason(d, heads, ffn_w, tile)
+    split_qkv = SPLIT_QKV if split_qkv is None else split_qkv
+    n_tile = _out_tile(tile, d, out_tile)
+    why = unsupported_reason(d, heads, ffn_w, tile) or _tile_reason(n_tile, d)
     if why:
         raise ValueError(f"fused decoder block: {why}; use the XLA path (sample(..., fused=False))")
     if tp != padded_tokens(t_valid):
@@ -234,7 +258,7 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
     if interpret is None:  # decided when lowering: Triton for CUDA, the interpreter anywhere else
         def run(interp):
             return adaln_block(params, x_BTD, plan_BMD, shift_row, heads=heads, t_valid=t_valid, tile=tile,
-                               interpret=interp)
+                               split_qkv=split_qkv, out_tile=n_tile, interpret=interp)
         return lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
     dtype = x_BTD.dtype
     dh = d // heads
@@ -252,23 +276,61 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
     sa = params["self_attn"]
     call = functools.partial(_call, interpret=interpret)
     n1 = norm_ops("norm1")
-    ops = [x_BTD, plan_BMD, *n1, w(sa["q"]), bias(sa["q"]), w(sa["k"]), bias(sa["k"]), w(sa["v"]), bias(sa["v"])]
-    attn = call(functools.partial(_attn_kernel, row=shift_row, t_valid=t_valid, dh=dh, has_norm=bool(n1),
-                                  dtype=dtype, tile=tile),
-                (b, heads), ops, [True, True] + [False] * (len(ops) - 2),
-                jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=8)
-    n_tile = _out_tile(tile, d)
+    if split_qkv:
+        qkv = sa["qkv"] if "qkv" in sa else _concat_qkv(sa)
+        ops = [x_BTD, plan_BMD, *n1, w(qkv), bias(qkv)]
+        proj = call(functools.partial(_proj_kernel, row=shift_row, has_norm=bool(n1), dtype=dtype, tile=tile,
+                                      n_tile=n_tile, gelu=False),
+                    (b, 3 * d // n_tile), ops, [True, True] + [False] * (len(ops) - 2),
+                    jax.ShapeDtypeStruct((b, tp, 3 * d), dtype), num_warps=4)
+        attn = call(functools.partial(_attn_core_kernel, t_valid=t_valid, dh=dh), (b, heads), [proj], [True],
+                    jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
+    else:
+        ops = [x_BTD, plan_BMD, *n1, w(sa["q"]), bias(sa["q"]), w(sa["k"]), bias(sa["k"]), w(sa["v"]),
+               bias(sa["v"])]
+        attn = call(functools.partial(_attn_kernel, row=shift_row, t_valid=t_valid, dh=dh, has_norm=bool(n1),
+                                      dtype=dtype, tile=tile),
+                    (b, heads), ops, [True, True] + [False] * (len(ops) - 2),
+                    jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=8)
     x1 = call(functools.partial(_out_kernel, gate_row=shift_row + 2, tile=tile, n_tile=n_tile), (b, d // n_tile),
               [attn, x_BTD, plan_BMD, w(sa["out"]), bias(sa["out"])], [True, True, True, False, False],
               jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
     n2 = norm_ops("norm2")
     ops = [x1, plan_BMD, *n2, w(params["linear1"]), bias(params["linear1"])]
-    hid = call(functools.partial(_mlp_in_kernel, row=shift_row + 3, has_norm=bool(n2), dtype=dtype, tile=tile),
+    hid = call(functools.partial(_proj_kernel, row=shift_row + 3, has_norm=bool(n2), dtype=dtype, tile=tile,
+                                 n_tile=tile, gelu=True),
                (b, ffn_w // tile), ops, [True, True] + [False] * (len(ops) - 2),
                jax.ShapeDtypeStruct((b, tp, ffn_w), dtype), num_warps=4)
     return call(functools.partial(_out_kernel, gate_row=shift_row + 5, tile=tile, n_tile=n_tile), (b, d // n_tile),
                 [hid, x1, plan_BMD, w(params["linear2"]), bias(params["linear2"])],
                 [True, True, True, False, False], jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
+
+
+def _tile_reason(n_tile: int, d: int) -> str | None:
+    if n_tile < 16 or n_tile & (n_tile - 1) or d % n_tile:
+        return f"output tile {n_tile} must be a power of two >= 16 dividing the width {d}"
+    return None
+
+
+def _concat_qkv(sa):
+    return {"w": jnp.concatenate([sa[n]["w"] for n in "qkv"], axis=1),
+            "b": jnp.concatenate([sa[n]["b"] for n in "qkv"])}
+
+
+def prepare_blocks(blocks, dtype, split_qkv: bool | None = None):
+    """The decoder blocks' params cast to dtype once, with the split layout's q/k/v weights concatenated,
+    so a loop over DDIM steps does neither per step."""
+    split_qkv = SPLIT_QKV if split_qkv is None else split_qkv
+
+    def cast(layer):  # the kernels' dense layers only: norms keep their dtype, as in the XLA block
+        return {k: v.astype(dtype) for k, v in layer.items()}
+    out = []
+    for p in blocks:
+        sa = {n: cast(p["self_attn"][n]) for n in ("q", "k", "v", "out")}
+        if split_qkv:
+            sa["qkv"] = _concat_qkv(sa)
+        out.append({**p, "self_attn": sa, "linear1": cast(p["linear1"]), "linear2": cast(p["linear2"])})
+    return out
 
 
 # ----------------------------------------------------------------------------------------------- the DDIM step
@@ -329,7 +391,8 @@ def _pad_to(a, shape):
 
 
 def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, clip: float | None = 1.0,
-                unroll: int | bool = 1, interpret: bool | None = None):
+                unroll: int | bool = 1, split_qkv: bool | None = None, out_tile: int | None = None,
+                interpret: bool | None = None):
     """Deterministic DDIM over the fused blocks and `_step_kernel`: per step 4 kernels per block plus one.
 
     net: the noise network's params (`ac_proj`, `dec_pos`, `decoder`, `eps_out`); plan_KBMD: `dit.decode_plan`
@@ -339,7 +402,7 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
     if interpret is None:
         def run(interp):
             return ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, heads=heads, clip=clip,
-                               unroll=unroll, interpret=interp)
+                               unroll=unroll, split_qkv=split_qkv, out_tile=out_tile, interpret=interp)
         return lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
     from ditjax.dit import _action_tokens  # dit imports this module
     dtype = plan_KBMD.dtype
@@ -347,7 +410,8 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
     d = net["dec_pos"].shape[1]
     tp, a_pad = padded_tokens(t), padded_tokens(a)
     tile = pick_tile(d, net["decoder"][0]["linear1"]["w"].shape[1])
-    n_tile = _out_tile(tile, d)
+    split_qkv = SPLIT_QKV if split_qkv is None else split_qkv
+    n_tile = _out_tile(tile, d, out_tile)
     # the small action-side weights padded once: zero rows/columns keep the padded action lanes at exactly 0
     fc1, fc2, lin = net["ac_proj"]["fc1"], net["ac_proj"]["fc2"], net["eps_out"]["linear"]
     w1, b1 = _pad_to(fc1["w"].astype(dtype), (a_pad, a_pad)), _pad_to(fc1["b"].astype(dtype), (a_pad,))
@@ -359,6 +423,7 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
     coef = _pad_to(jnp.stack([jnp.sqrt(abar_t), jnp.sqrt(1.0 - abar_t), jnp.sqrt(abar_prev),
                               jnp.sqrt(1.0 - abar_prev)], axis=1).astype(jnp.float32), (ts.shape[0], 16))
     n_mod = len(MODULATIONS)
+    blocks = prepare_blocks(net["decoder"], dtype, split_qkv)
     step = functools.partial(_step_kernel, tile=tile, n_tile=n_tile, dtype=dtype, clip=clip)
     step_out = (jax.ShapeDtypeStruct((b, tp, a_pad), jnp.float32), jax.ShapeDtypeStruct((b, tp, d), dtype))
 
@@ -366,8 +431,9 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
         x, tok = carry
         plan_k, k = xs
         h = tok
-        for i, p in enumerate(net["decoder"]):
-            h = adaln_block(p, h, plan_k, n_mod * i, heads=heads, t_valid=t, tile=tile, interpret=interpret)
+        for i, p in enumerate(blocks):
+            h = adaln_block(p, h, plan_k, n_mod * i, heads=heads, t_valid=t, tile=tile, split_qkv=split_qkv,
+                            out_tile=n_tile, interpret=interpret)
         ops = [h, plan_k, x, coef, k[None], lw, lb, w1, b1, w2, b2, pos]
         x, tok = _call(step, (b, d // n_tile), ops, [True] * 3 + [False] * (len(ops) - 3), step_out,
                        interpret=interpret, num_warps=4)

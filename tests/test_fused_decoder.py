@@ -33,18 +33,19 @@ def _pad(x):
     return jnp.pad(x, ((0, 0), (0, fused_decoder.padded_tokens(t) - t), (0, 0)))
 
 
-_fused = jax.jit(lambda p, x, plan, tile: fused_decoder.adaln_block(p, x, plan, 1, heads=HEADS, t_valid=T,
-                                                                      tile=tile), static_argnums=3)
+_fused = jax.jit(lambda p, x, plan, tile, split=False, out_tile=None: fused_decoder.adaln_block(
+    p, x, plan, 1, heads=HEADS, t_valid=T, tile=tile, split_qkv=split, out_tile=out_tile), static_argnums=(3, 4, 5))
 
 
+# (K tile, q/k/v as a kernel of its own, output column tile): the default layout at two tiles, the split layout
 @pytest.mark.parametrize("dtype,tol", [(jnp.float32, 1e-5), (jnp.bfloat16, 0.04)])
-@pytest.mark.parametrize("tile", [16, None])
-def test_fused_block_matches_the_xla_block(dtype, tol, tile):
+@pytest.mark.parametrize("tile,split,out_tile", [(16, False, None), (None, False, None), (None, True, 16)])
+def test_fused_block_matches_the_xla_block(dtype, tol, tile, split, out_tile):
     p = _block(dtype)
     x, plan = _inputs(dtype)
     ref = dit_decoder.adaln_body(p, x, tuple(plan[:, 1 + j] for j in range(6)), heads=HEADS, rate=0.0, key=None,
                                  train=False)
-    out = _fused(p, _pad(x), plan, tile)[:, :T]
+    out = _fused(p, _pad(x), plan, tile, split, out_tile)[:, :T]
     assert out.dtype == dtype and out.shape == (B, T, D)
     ref32, out32 = np.asarray(ref, np.float32), np.asarray(out, np.float32)
     assert np.abs(out32 - ref32).max() <= tol * max(1.0, np.abs(ref32).max())
@@ -76,6 +77,8 @@ def test_bad_shapes_get_named_errors():
         fused_decoder.adaln_block(p, x, plan, 1, heads=HEADS, t_valid=T)
     with pytest.raises(ValueError, match="head width 8"):
         fused_decoder.adaln_block(p, _pad(x), plan, 1, heads=8, t_valid=T)
+    with pytest.raises(ValueError, match="output tile 24"):
+        fused_decoder.adaln_block(p, _pad(x), plan, 1, heads=HEADS, t_valid=T, out_tile=24)
     assert fused_decoder.unsupported_reason(512, 8, 2048) is None
     assert "multiples of the tile" in fused_decoder.unsupported_reason(80, 5, 160, tile=32)
     assert fused_decoder.pick_tile(512, 2048) == 64 and fused_decoder.pick_tile(96, 192) == 32
@@ -87,7 +90,7 @@ def test_bad_shapes_get_named_errors():
 CFG = PolicyConfig.preset("tiny", d_model=D, heads=HEADS, ffn_dim=FFN, chunk=12, cameras=("top",))
 
 
-def test_sample_fused_equals_sample():
+def test_sample_fused_equals_sample(monkeypatch):
     policy = ditjax.make_policy(CFG)
     params = policy.init(jax.random.key(0))
     # perturb every matrix, so the zero-initialised gates open and each block changes its input
@@ -102,9 +105,11 @@ def test_sample_fused_equals_sample():
     plain = jax.jit(policy.sample)(params, obs, key)
     # most values lie inside DDIM's clip at +-1, so agreement is not two arrays of clipped ones
     assert np.mean(np.abs(np.asarray(plain)) < 0.999) > 0.5
-    for fused in ("blocks", True):
+    for fused, split in (("blocks", False), (True, False), (True, True)):
+        monkeypatch.setattr(fused_decoder, "SPLIT_QKV", split)
         out = jax.jit(lambda p, o, k: policy.sample(p, o, k, fused=fused))(params, obs, key)
-        np.testing.assert_allclose(np.asarray(out), np.asarray(plain), atol=2e-6, err_msg=f"fused={fused}")
+        np.testing.assert_allclose(np.asarray(out), np.asarray(plain), atol=2e-6,
+                                   err_msg=f"fused={fused}, split_qkv={split}")
 
 
 def test_sample_fused_refuses_what_it_cannot_run():
@@ -122,9 +127,9 @@ def test_sample_fused_refuses_what_it_cannot_run():
         jax.eval_shape(lambda p, o: narrow.sample(p, o, jax.random.key(0), fused=True), narrow_params, obs)
 
 
-def test_dit_release_sample_lowers_to_triton_for_cuda():
+def test_dit_release_sample_lowers_to_triton_for_cuda(monkeypatch):
     """The whole batch-1 call of the release policy lowers for CUDA with 4 Triton kernels per decoder block
-    (and one for the head, the DDIM update and the next tokens when all is fused)."""
+    (5 in the split q/k/v layout), and one for the head, the DDIM update and the next tokens when all is fused."""
     cfg = PolicyConfig.preset("dit_release", cameras=("cam_high", "cam_low", "cam_right_wrist"), image_size=(224, 224),
                               proprio_dim=14, action_dim=14, compute_dtype="bfloat16")
     policy = ditjax.make_policy(cfg)
@@ -138,3 +143,5 @@ def test_dit_release_sample_lowers_to_triton_for_cuda():
     assert lowered(False).count("xla.gpu.triton") == 0
     assert lowered("blocks").count("xla.gpu.triton") == 4 * cfg.dec_layers
     assert lowered(True).count("xla.gpu.triton") == 4 * cfg.dec_layers + 1
+    monkeypatch.setattr(fused_decoder, "SPLIT_QKV", True)
+    assert lowered(True).count("xla.gpu.triton") == 5 * cfg.dec_layers + 1
