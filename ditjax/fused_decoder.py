@@ -10,6 +10,9 @@ matmul stage, with the layer norms, modulations, bias, GELU, gates and residuals
 3. `_mlp_in_kernel`, grid (B, ffn / tile): LayerNorm 2, shift/scale, linear1 and GELU.
 4. `_out_kernel` again, for linear2, its gate and the residual add.
 
+With `SPLIT_QKV` (or `adaln_block(..., split_qkv=True)`) kernel 1 is two: the q/k/v projection over 3D / out_tile
+column tiles (more programs at batch 1 than the heads), then attention alone, grid (B, heads).
+
 `ddim_sample` runs the whole denoising loop on them, with `_step_kernel` as the fifth kind: the output head,
 the DDIM update and the next step's action tokens in one kernel, so a DDIM step is 4 x blocks + 1 kernels.
 
