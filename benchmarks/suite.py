@@ -319,6 +319,16 @@ def setup_train_ref(spec):
     return timed
 
 
+def _perturbed(params, scale=0.02):
+    """Every matrix plus scale x N(0, 1) noise (same dtype): at init the decoder's gates are zero, so each block is
+    the identity and a fused-vs-XLA comparison would test only the head. Timing does not depend on the values."""
+    import jax
+    leaves, tree = jax.tree.flatten(params)
+    keys = jax.random.split(jax.random.PRNGKey(7), len(leaves))
+    return jax.tree.unflatten(tree, [a + (scale * jax.random.normal(k, a.shape)).astype(a.dtype) if a.ndim == 2 else a
+                                     for a, k in zip(leaves, keys)])
+
+
 def setup_latency_ours(spec):
     _apply_variant(spec)
     import jax
@@ -327,11 +337,14 @@ def setup_latency_ours(spec):
     from ditjax.data.normalize import NormStats, unnormalize
     dtype, batch, size = spec["dtype"], spec["batch"], spec.get("image", 224)
     cfg = ditjax.PolicyConfig.preset(spec.get("preset", "dit_release"), **dict(RELEASE, image_size=(size, size)),
-                                     compute_dtype="bfloat16" if dtype == "bf16" else "float32")
+                                     compute_dtype="bfloat16" if dtype == "bf16" else "float32",
+                                     **spec.get("model", {}))
     policy = ditjax.make_policy(cfg)
     params = jax.jit(policy.init)(jax.random.PRNGKey(0))
     if spec.get("precast"):  # bf16 copies made once, as a deployed policy (and ditjax.rollout) would hold them
         params = jax.jit(lambda p: ditjax.policy.inference_params(cfg, p))(params)
+    if spec.get("fused"):  # open adaLN-Zero's zero gates, so the check below compares blocks that do something
+        params = jax.jit(_perturbed)(params)
     a = cfg.action_dim
     stats = NormStats(mean=jnp.zeros(a), std=jnp.ones(a), min=-2 * jnp.ones(a), max=2 * jnp.ones(a))
     rng = np.random.default_rng(0)
@@ -343,7 +356,8 @@ def setup_latency_ours(spec):
 
     def sample(p, o, k, **extra):
         return unnormalize(stats, policy.sample(p, o, k, **{**kw, **extra}))
-    flops = model_flops(lambda: lambda p, o, k: sample(p, o, k), params, obs, key)
+    # counted on the XLA decoder: the same model, and the count does not look inside Pallas kernels
+    flops = model_flops(lambda: lambda p, o, k: sample(p, o, k, fused=False), params, obs, key)
     fn = jax.jit(sample).lower(params, obs, key).compile()
     check = {}
     if spec.get("fused") and batch <= 64:  # the Pallas kernels against the XLA decoder, same inputs, on this card
@@ -426,7 +440,7 @@ def _rollout_program(spec):
     from ditjax.rollout import rollout
     cfg = ditjax.PolicyConfig.preset(spec.get("preset", "dit_release"), cameras=ROLLOUT_CAMS, image_size=(size, size),
                                      proprio_dim=env.proprio_dim, action_dim=env.action_dim, chunk=100,
-                                     compute_dtype="bfloat16")
+                                     compute_dtype="bfloat16", **spec.get("model", {}))
     policy = ditjax.make_policy(cfg)
     params = jax.jit(policy.init)(jax.random.PRNGKey(0))
     opts = {"fused": spec["fused"]} if spec.get("fused") else None
@@ -435,11 +449,11 @@ def _rollout_program(spec):
     return fn.lower(params, keys).compile(), (params, keys)
 
 
-def _policy_query_flops(size, preset):
+def _policy_query_flops(size, preset, model=None):
     import jax
     import ditjax
     cfg = ditjax.PolicyConfig.preset(preset, cameras=ROLLOUT_CAMS, image_size=(size, size), proprio_dim=14,
-                                     action_dim=14, chunk=100, compute_dtype="bfloat16")
+                                     action_dim=14, chunk=100, compute_dtype="bfloat16", **(model or {}))
     policy = ditjax.make_policy(cfg)
     params = jax.eval_shape(policy.init, jax.random.PRNGKey(0))
     obs = {"images": {c: jax.ShapeDtypeStruct((1, size, size, 3), np.uint8) for c in ROLLOUT_CAMS},
@@ -452,7 +466,7 @@ def setup_rollout(spec):
     call), so small cases can share a worker."""
     progs = [(s, *_rollout_program(s)) for s in spec["modes"]]
     first = spec["modes"][0]
-    flops = (_policy_query_flops(first.get("image", 224), first.get("preset", "dit_release"))
+    flops = (_policy_query_flops(first.get("image", 224), first.get("preset", "dit_release"), first.get("model", {}))
              if any("q" in s for s in spec["modes"]) else None)
 
     def timed():
@@ -536,9 +550,10 @@ SETUPS = {"peak": setup_peak, "train_ours": setup_train_ours, "train_part": setu
 # ----------------------------------------------------------------------------------------------- the case list
 
 FULL = dict(preset="dit_release", image=224, batch=150, small_batch=128, small_image=128, lat_batch=64,
-            worlds=(1, 64, 1024), physics_worlds=(1, 64, 1024, 4096), paper="dit_paper", peak_n=8192)
+            worlds=(1, 64, 1024), physics_worlds=(1, 64, 1024, 4096), paper="dit_paper", peak_n=8192, model={})
+# --smoke: the same cases at toy sizes, for CPU checks; two heads of 16 so the fused decoder's cases run too
 SMOKE = dict(preset="tiny", image=32, batch=2, small_batch=2, small_image=32, lat_batch=2, worlds=(1, 2),
-             physics_worlds=(1, 2), paper="tiny", peak_n=256)   # --smoke: the same cases at toy sizes, for CPU checks
+             physics_worlds=(1, 2), paper="tiny", peak_n=256, model={"heads": 2})
 
 
 TRITON_ANY = {"XLA_FLAGS": "--xla_gpu_triton_gemm_any=true"}
@@ -558,7 +573,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
 
     def lat(name, batch, dtype, variant, env=None, mem=None, **kw):
         return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
-                                variant=variant, **kw), mem=mem or (0.03 if batch == 1 else 0.06), env=env or {})
+                                variant=variant, model=sc["model"], **kw), mem=mem or (0.03 if batch == 1 else 0.06), env=env or {})
     # Cases that both the train/latency groups and the profile group run, defined once.
     train_main = train_bf16("train_ours_bf16", profile=5)
     lat_b1 = {c.name: c for c in [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False),
@@ -574,7 +589,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                       "decoder blocks and DDIM step", precast=True, fused=True, profile=20),
                                   lat("lat_b1_precast_fused_split", 1, "bf16", "plan + params cast once + fused "
                                       "Pallas decoder (q/k/v its own kernel) and DDIM step", precast=True, fused=True,
-                                      fused_split=True, profile=20)]}
+                                      fused_split=True, profile=20),
+                                  lat("lat_b1_precast_fused_vmapcams", 1, "bf16", "plan + params cast once + fused "
+                                      "Pallas decoder and DDIM step + vmapped cameras", precast=True, fused=True,
+                                      vmap_cameras=True, profile=20)]}
     if "train" in groups:
         first += [train_main]
         if ref:
@@ -668,7 +686,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_triton", " (Triton GEMMs with fusions)", env=TRITON_ANY)]
     if "rollout" in groups:
         def mode(label, worlds, **kw):
-            return dict(label=label, task=task, worlds=worlds, steps=roll_steps, image=img, preset=pre, **kw)
+            return dict(label=label, task=task, worlds=worlds, steps=roll_steps, image=img, preset=pre,
+                        model=sc["model"], **kw)
         # two workers, so the seven small programs compile in two processes rather than one after another
         second.append(C("roll_physics", me, dict(kind="rollout", modes=[
             mode("physics", n, mode="physics") for n in sc["physics_worlds"]]), mem=0.05))
