@@ -23,11 +23,12 @@ from common import kernel_profile, markdown_table, time_calls
 from ditjax import dit_decoder, fused_decoder
 
 D, HEADS, FFN, T, BLOCKS = 512, 8, 2048, 100, 6
-# the fused layouts timed against XLA: the default (q/k/v inside attention, 16 output tiles of 32 columns), then
-# more programs per kernel at batch 1 (32 output tiles of 16; q/k/v as its own kernel over 48 or 96 tiles), then a
-# wider K step (fewer loop iterations, more registers)
+# the fused layouts timed against XLA: the default (q/k/v inside attention, 16 output tiles of 32 columns, all 128
+# rows per program), then more programs per kernel at batch 1 (32 output tiles of 16; q/k/v as its own kernel over
+# 48 or 96 tiles; two row tiles of 64), then a wider K step (fewer loop iterations, more registers)
 VARIANTS = {"fused": {}, "fused_out16": {"out_tile": 16}, "fused_split": {"split": True},
-            "fused_split_out16": {"split": True, "out_tile": 16}, "fused_k128": {"tile": 128}}
+            "fused_split_out16": {"split": True, "out_tile": 16}, "fused_rows64": {"row_tile": 64},
+            "fused_split_rows64": {"split": True, "row_tile": 64}, "fused_k128": {"tile": 128}}
 
 
 def main():
@@ -54,11 +55,11 @@ def main():
                                            rate=0.0, key=None, train=False)
             return x
 
-        def fused(blocks, x, plan, *, split=False, out_tile=None, tile=None):
+        def fused(blocks, x, plan, *, split=False, out_tile=None, row_tile=None, tile=None):
             h = jnp.pad(x, ((0, 0), (0, tp - T), (0, 0)))
             for i, p_ in enumerate(blocks):
                 h = fused_decoder.adaln_block(p_, h, plan, 6 * i, heads=HEADS, t_valid=T, split_qkv=split,
-                                              out_tile=out_tile, tile=tile)
+                                              out_tile=out_tile, row_tile=row_tile, tile=tile)
             return h[:, :T]
 
         # each layout gets its weights prepared once (cast, q/k/v concatenated), as ddim_sample does per call

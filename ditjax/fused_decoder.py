@@ -11,7 +11,8 @@ matmul stage, with the layer norms, modulations, bias, GELU, gates and residuals
 4. `_out_kernel` again, for linear2, its gate and the residual add.
 
 With `SPLIT_QKV` (or `adaln_block(..., split_qkv=True)`) kernel 1 is two: the q/k/v projection over 3D / out_tile
-column tiles (more programs at batch 1 than the heads), then attention alone, grid (B, heads).
+column tiles (more programs at batch 1 than the heads), then attention alone, grid (B, heads). With `ROW_TILE`
+(`row_tile=`) every kernel but the unsplit attention also splits its token rows over programs.
 
 `ddim_sample` runs the whole denoising loop on them, with `_step_kernel` as the fifth kind: the output head,
 the DDIM update and the next step's action tokens in one kernel, so a DDIM step is 4 x blocks + 1 kernels.
@@ -38,6 +39,7 @@ from ditjax.dit_decoder import MODULATIONS
 TILE = 64            # default width of the K and N tiles every kernel loops over
 SPLIT_QKV = False    # default layout: q/k/v projections inside the attention kernel (True: a kernel of their own)
 OUT_TILE = None      # default column tile of the kernels that write width D (None: `_out_tile`'s rule)
+ROW_TILE = None      # default token rows per program (None: all of them)
 LN_EPS = 1e-5        # nn.layer_norm's default
 _NEG = -1e30         # softmax mask value for padded keys (finite: exp underflows to exactly 0)
 
@@ -137,9 +139,9 @@ def _attn_kernel(x_ref, plan_ref, *refs, row, t_valid, dh, has_norm, dtype, tile
 
 def _attend(q, k, v, t_valid):
     """softmax(q k^T / sqrt(dh)) v over the first t_valid keys, f32 scores, in v's dtype for the last matmul."""
-    rows, dh = q.shape
+    dh = q.shape[1]
     s = lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) / math.sqrt(dh)
-    key_ok = lax.broadcasted_iota(jnp.int32, (rows, rows), 1) < t_valid
+    key_ok = lax.broadcasted_iota(jnp.int32, (q.shape[0], k.shape[0]), 1) < t_valid
     s = jnp.where(key_ok, s, _NEG)
     p = jnp.exp(s - s.max(axis=1, keepdims=True))
     p = p / p.sum(axis=1, keepdims=True)
@@ -147,10 +149,12 @@ def _attend(q, k, v, t_valid):
 
 
 def _attn_core_kernel(qkv_ref, o_ref, *, t_valid, dh):
-    """The split layout's attention (grid (B, heads)): the head's q, k, v read from the projection's [Tp, 3D]."""
-    h = pl_program_id(1)
-    d = o_ref.shape[1]
-    q, k, v = (qkv_ref[:, pl_ds(j * d + h * dh, dh)] for j in range(3))
+    """The split layout's attention (grid (B, heads, row tiles)): the head's q for the program's query rows, its k
+    and v for all rows, read from the projection's [Tp, 3D]."""
+    h, r = pl_program_id(1), pl_program_id(2)
+    rt, d = o_ref.shape
+    q = qkv_ref[pl_ds(r * rt, rt), pl_ds(h * dh, dh)]
+    k, v = (qkv_ref[:, pl_ds(j * d + h * dh, dh)] for j in (1, 2))
     o_ref[:, pl_ds(h * dh, dh)] = _attend(q, k, v, t_valid).astype(o_ref.dtype)
 
 
@@ -200,21 +204,27 @@ def pl_program_id(axis):
 
 # ----------------------------------------------------------------------------------------------- the block
 
-def _call(kernel, grid, operands, batched, out, *, interpret, num_warps):
-    """pallas_call with one program per (batch row, grid[1] index); `batched[i]`: operand i has a batch axis.
+def _call(kernel, grid, operands, kinds, out, *, interpret, num_warps, row_tile=None):
+    """pallas_call over grid (batch, columns[, row tiles]); kinds[i] says what a program sees of operand i:
+    "batch" its batch row, "rows" its row tile of its batch row (row_tile rows), "whole" all of it.
 
-    out: one ShapeDtypeStruct or a tuple of them, each with a batch axis (a program sees its batch row)."""
+    out: one ShapeDtypeStruct or a tuple of them, each with a batch axis; a program sees its row tile of its
+    batch row when row_tile is given, else its batch row."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plgpu
 
-    def spec(x, has_batch=True):
-        if has_batch:
-            return pl.BlockSpec((None, *x.shape[1:]), lambda b, j, _n=len(x.shape): (b,) + (0,) * (_n - 1))
-        return pl.BlockSpec(x.shape, lambda b, j, _n=len(x.shape): (0,) * _n)
+    def spec(x, kind):
+        n = len(x.shape)
+        if kind == "rows":
+            return pl.BlockSpec((None, row_tile, *x.shape[2:]), lambda b, j, r=0: (b, r) + (0,) * (n - 2))
+        if kind == "batch":
+            return pl.BlockSpec((None, *x.shape[1:]), lambda b, j, r=0: (b,) + (0,) * (n - 1))
+        return pl.BlockSpec(x.shape, lambda b, j, r=0: (0,) * n)
+    out_kind = "rows" if row_tile else "batch"
     return pl.pallas_call(
         kernel, out_shape=out, grid=grid,
-        in_specs=[spec(x, bt) for x, bt in zip(operands, batched)],
-        out_specs=tuple(spec(o) for o in out) if isinstance(out, tuple) else spec(out),
+        in_specs=[spec(x, k) for x, k in zip(operands, kinds)],
+        out_specs=tuple(spec(o, out_kind) for o in out) if isinstance(out, tuple) else spec(out, out_kind),
         compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=2),
         interpret=interpret)(*operands)
 
@@ -236,7 +246,8 @@ def _norm_refs(refs, has_norm):
 
 
 def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid: int, tile: int | None = None,
-                split_qkv: bool | None = None, out_tile: int | None = None, interpret: bool | None = None):
+                split_qkv: bool | None = None, out_tile: int | None = None, row_tile: int | None = None,
+                interpret: bool | None = None):
     """One adaLN decoder block on padded tokens x [B, Tp, D] (Tp = `padded_tokens(t_valid)`).
 
     plan_BMD holds the block's six modulation vectors at rows shift_row .. shift_row + 5 in
@@ -244,7 +255,9 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
     are never attended to and their outputs are meaningless. split_qkv (None: `SPLIT_QKV`): the q/k/v
     projection as a kernel of its own over 3D / out_tile column tiles, then attention alone (five kernels);
     params may then carry `self_attn["qkv"]` from `prepare_blocks`. out_tile (None: `OUT_TILE`, else the
-    `_out_tile` rule): column tile of the kernels that write width D. interpret=None: Triton when lowered for
+    `_out_tile` rule): column tile of the kernels that write width D. row_tile (None: `ROW_TILE`, else all Tp
+    rows): the token rows per program of every kernel but the unsplit attention (their rows are independent;
+    a smaller tile gives more programs at batch 1). interpret=None: Triton when lowered for
     CUDA, Pallas' interpreter on any other platform.
     """
     b, tp, d = x_BTD.shape
@@ -252,16 +265,19 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
     tile = pick_tile(d, ffn_w) if tile is None else tile
     split_qkv = SPLIT_QKV if split_qkv is None else split_qkv
     n_tile = _out_tile(tile, d, out_tile)
-    why = unsupported_reason(d, heads, ffn_w, tile) or _tile_reason(n_tile, d)
-    if why:
-        raise ValueError(f"fused decoder block: {why}; use the XLA path (sample(..., fused=False))")
+    row_tile = ROW_TILE if row_tile is None else row_tile
+    rt = tp if row_tile is None else row_tile
     if tp != padded_tokens(t_valid):
         raise ValueError(f"fused decoder block: {tp} token rows for {t_valid} valid tokens; pad to "
                          f"{padded_tokens(t_valid)} (padded_tokens)")
+    why = (unsupported_reason(d, heads, ffn_w, tile) or _tile_reason(n_tile, d, "output tile", "the width")
+           or _tile_reason(rt, tp, "row tile", "the padded tokens"))
+    if why:
+        raise ValueError(f"fused decoder block: {why}; use the XLA path (sample(..., fused=False))")
     if interpret is None:  # decided when lowering: Triton for CUDA, the interpreter anywhere else
         def run(interp):
             return adaln_block(params, x_BTD, plan_BMD, shift_row, heads=heads, t_valid=t_valid, tile=tile,
-                               split_qkv=split_qkv, out_tile=n_tile, interpret=interp)
+                               split_qkv=split_qkv, out_tile=n_tile, row_tile=rt, interpret=interp)
         return lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
     dtype = x_BTD.dtype
     dh = d // heads
@@ -277,41 +293,49 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
         return [n["scale"], n["bias"]] if "scale" in n else []
 
     sa = params["self_attn"]
+    rows = tp // rt
     call = functools.partial(_call, interpret=interpret)
+    rcall = functools.partial(_call, interpret=interpret, row_tile=rt)   # grid (B, columns, row tiles)
+    lead = ["rows", "batch"]   # x (or the attention output), then the plan
+    whole = ["whole"] * 8
+
+    def grid(cols):
+        return (b, cols, rows)
     n1 = norm_ops("norm1")
     if split_qkv:
         qkv = sa["qkv"] if "qkv" in sa else _concat_qkv(sa)
         ops = [x_BTD, plan_BMD, *n1, w(qkv), bias(qkv)]
-        proj = call(functools.partial(_proj_kernel, row=shift_row, has_norm=bool(n1), dtype=dtype, tile=tile,
-                                      n_tile=n_tile, gelu=False),
-                    (b, 3 * d // n_tile), ops, [True, True] + [False] * (len(ops) - 2),
-                    jax.ShapeDtypeStruct((b, tp, 3 * d), dtype), num_warps=4)
-        attn = call(functools.partial(_attn_core_kernel, t_valid=t_valid, dh=dh), (b, heads), [proj], [True],
-                    jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
-    else:
+        proj = rcall(functools.partial(_proj_kernel, row=shift_row, has_norm=bool(n1), dtype=dtype, tile=tile,
+                                       n_tile=n_tile, gelu=False),
+                     grid(3 * d // n_tile), ops, lead + whole[:len(ops) - 2],
+                     jax.ShapeDtypeStruct((b, tp, 3 * d), dtype), num_warps=4)
+        attn = rcall(functools.partial(_attn_core_kernel, t_valid=t_valid, dh=dh), grid(heads), [proj], ["batch"],
+                     jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
+    else:  # all rows in one program: its k and v need every row
         ops = [x_BTD, plan_BMD, *n1, w(sa["q"]), bias(sa["q"]), w(sa["k"]), bias(sa["k"]), w(sa["v"]),
                bias(sa["v"])]
         attn = call(functools.partial(_attn_kernel, row=shift_row, t_valid=t_valid, dh=dh, has_norm=bool(n1),
                                       dtype=dtype, tile=tile),
-                    (b, heads), ops, [True, True] + [False] * (len(ops) - 2),
+                    (b, heads), ops, ["batch", "batch"] + whole[:len(ops) - 2],
                     jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=8)
-    x1 = call(functools.partial(_out_kernel, gate_row=shift_row + 2, tile=tile, n_tile=n_tile), (b, d // n_tile),
-              [attn, x_BTD, plan_BMD, w(sa["out"]), bias(sa["out"])], [True, True, True, False, False],
-              jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
+    out_kinds = lead[:1] + lead
+    x1 = rcall(functools.partial(_out_kernel, gate_row=shift_row + 2, tile=tile, n_tile=n_tile), grid(d // n_tile),
+               [attn, x_BTD, plan_BMD, w(sa["out"]), bias(sa["out"])], out_kinds + whole[:2],
+               jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
     n2 = norm_ops("norm2")
     ops = [x1, plan_BMD, *n2, w(params["linear1"]), bias(params["linear1"])]
-    hid = call(functools.partial(_proj_kernel, row=shift_row + 3, has_norm=bool(n2), dtype=dtype, tile=tile,
-                                 n_tile=tile, gelu=True),
-               (b, ffn_w // tile), ops, [True, True] + [False] * (len(ops) - 2),
-               jax.ShapeDtypeStruct((b, tp, ffn_w), dtype), num_warps=4)
-    return call(functools.partial(_out_kernel, gate_row=shift_row + 5, tile=tile, n_tile=n_tile), (b, d // n_tile),
-                [hid, x1, plan_BMD, w(params["linear2"]), bias(params["linear2"])],
-                [True, True, True, False, False], jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
+    hid = rcall(functools.partial(_proj_kernel, row=shift_row + 3, has_norm=bool(n2), dtype=dtype, tile=tile,
+                                  n_tile=tile, gelu=True),
+                grid(ffn_w // tile), ops, lead + whole[:len(ops) - 2],
+                jax.ShapeDtypeStruct((b, tp, ffn_w), dtype), num_warps=4)
+    return rcall(functools.partial(_out_kernel, gate_row=shift_row + 5, tile=tile, n_tile=n_tile), grid(d // n_tile),
+                 [hid, x1, plan_BMD, w(params["linear2"]), bias(params["linear2"])], out_kinds + whole[:2],
+                 jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
 
 
-def _tile_reason(n_tile: int, d: int) -> str | None:
-    if n_tile < 16 or n_tile & (n_tile - 1) or d % n_tile:
-        return f"output tile {n_tile} must be a power of two >= 16 dividing the width {d}"
+def _tile_reason(n: int, of: int, what: str, of_what: str) -> str | None:
+    if n < 16 or n & (n - 1) or of % n:
+        return f"{what} {n} must be a power of two >= 16 dividing {of_what}, {of}"
     return None
 
 
@@ -395,7 +419,7 @@ def _pad_to(a, shape):
 
 def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, clip: float | None = 1.0,
                 unroll: int | bool = 1, split_qkv: bool | None = None, out_tile: int | None = None,
-                interpret: bool | None = None):
+                row_tile: int | None = None, interpret: bool | None = None):
     """Deterministic DDIM over the fused blocks and `_step_kernel`: per step 4 kernels per block plus one.
 
     net: the noise network's params (`ac_proj`, `dec_pos`, `decoder`, `eps_out`); plan_KBMD: `dit.decode_plan`
@@ -405,7 +429,8 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
     if interpret is None:
         def run(interp):
             return ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, heads=heads, clip=clip,
-                               unroll=unroll, split_qkv=split_qkv, out_tile=out_tile, interpret=interp)
+                               unroll=unroll, split_qkv=split_qkv, out_tile=out_tile, row_tile=row_tile,
+                               interpret=interp)
         return lax.platform_dependent(cuda=lambda: run(False), default=lambda: run(True))
     from ditjax.dit import _action_tokens  # dit imports this module
     dtype = plan_KBMD.dtype
@@ -436,9 +461,9 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
         h = tok
         for i, p in enumerate(blocks):
             h = adaln_block(p, h, plan_k, n_mod * i, heads=heads, t_valid=t, tile=tile, split_qkv=split_qkv,
-                            out_tile=n_tile, interpret=interpret)
+                            out_tile=n_tile, row_tile=row_tile, interpret=interpret)
         ops = [h, plan_k, x, coef, k[None], lw, lb, w1, b1, w2, b2, pos]
-        x, tok = _call(step, (b, d // n_tile), ops, [True] * 3 + [False] * (len(ops) - 3), step_out,
+        x, tok = _call(step, (b, d // n_tile), ops, ["batch"] * 3 + ["whole"] * (len(ops) - 3), step_out,
                        interpret=interpret, num_warps=4)
         return (x, tok), None
 

@@ -53,6 +53,19 @@ def test_fused_block_matches_the_xla_block(dtype, tol, tile, split, out_tile):
     assert np.abs(out32 - np.asarray(x, np.float32)).max() > 0.1
 
 
+@pytest.mark.parametrize("split", [False, True])
+def test_row_tiles_give_the_same_block(split):
+    """20 tokens padded to 32 in two programs' row tiles of 16: the same as the XLA block."""
+    t = 20
+    p = _block(jnp.float32)
+    x, plan = _inputs(jnp.float32, t)
+    ref = dit_decoder.adaln_body(p, x, tuple(plan[:, 1 + j] for j in range(6)), heads=HEADS, rate=0.0, key=None,
+                                 train=False)
+    out = jax.jit(lambda p, x, plan: fused_decoder.adaln_block(p, x, plan, 1, heads=HEADS, t_valid=t, split_qkv=split,
+                                                               row_tile=16))(p, _pad(x), plan)[:, :t]
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-5 * max(1.0, float(np.abs(ref).max())))
+
+
 def test_padded_rows_never_reach_the_valid_ones():
     p = _block(jnp.float32)
     x, plan = _inputs(jnp.float32)
@@ -79,6 +92,8 @@ def test_bad_shapes_get_named_errors():
         fused_decoder.adaln_block(p, _pad(x), plan, 1, heads=8, t_valid=T)
     with pytest.raises(ValueError, match="output tile 24"):
         fused_decoder.adaln_block(p, _pad(x), plan, 1, heads=HEADS, t_valid=T, out_tile=24)
+    with pytest.raises(ValueError, match="row tile 32 must be a power of two >= 16 dividing the padded tokens, 16"):
+        fused_decoder.adaln_block(p, _pad(x), plan, 1, heads=HEADS, t_valid=T, row_tile=32)
     assert fused_decoder.unsupported_reason(512, 8, 2048) is None
     assert "multiples of the tile" in fused_decoder.unsupported_reason(80, 5, 160, tile=32)
     assert fused_decoder.pick_tile(512, 2048) == 64 and fused_decoder.pick_tile(96, 192) == 32
