@@ -65,9 +65,11 @@ def _apply_variant(spec):
         nn.GROUP_NORM_GRADIENT = "custom_vjp"
     if spec.get("attention"):
         nn.ATTENTION_IMPLEMENTATION = spec["attention"]
-    if spec.get("fused_split"):  # the fused decoder's q/k/v as a kernel of its own (five kernels a block)
+    if spec.get("fused_layout"):  # the fused decoder's switches, e.g. {"SPLIT_QKV": True, "ROW_TILE": 64}
         from ditjax import fused_decoder
-        fused_decoder.SPLIT_QKV = True
+        for name, value in spec["fused_layout"].items():
+            assert hasattr(fused_decoder, name), name
+            setattr(fused_decoder, name, value)
     if spec.get("stem") == "direct":
         from ditjax import vision
         vision.STEM_SPACE_TO_DEPTH = False
@@ -589,7 +591,11 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                       "decoder blocks and DDIM step", precast=True, fused=True, profile=20),
                                   lat("lat_b1_precast_fused_split", 1, "bf16", "plan + params cast once + fused "
                                       "Pallas decoder (q/k/v its own kernel) and DDIM step", precast=True, fused=True,
-                                      fused_split=True, profile=20),
+                                      fused_layout={"SPLIT_QKV": True}, profile=20),
+                                  lat("lat_b1_precast_fused_split_rows64", 1, "bf16", "plan + params cast once + "
+                                      "fused Pallas decoder (q/k/v its own kernel, row tiles of 64) and DDIM step",
+                                      precast=True, fused=True, fused_layout={"SPLIT_QKV": True, "ROW_TILE": 64},
+                                      profile=20),
                                   lat("lat_b1_precast_fused_vmapcams", 1, "bf16", "plan + params cast once + fused "
                                       "Pallas decoder and DDIM step + vmapped cameras", precast=True, fused=True,
                                       vmap_cameras=True, profile=20)]}
