@@ -7,8 +7,11 @@ matmul stage, with the layer norms, modulations, bias, GELU, gates and residuals
 1. `_attn_kernel`, grid (B, heads): LayerNorm 1, shift/scale, the head's q/k/v projections, softmax attention
    over the valid tokens; writes the head's [T, dh] slice of the attention output.
 2. `_out_kernel`, grid (B, D / n_tile): the output projection, its gate and the residual add.
-3. `_mlp_in_kernel`, grid (B, ffn / tile): LayerNorm 2, shift/scale, linear1 and GELU.
+3. `_proj_kernel`, grid (B, ffn / n_tile): LayerNorm 2, shift/scale, linear1 and GELU.
 4. `_out_kernel` again, for linear2, its gate and the residual add.
+
+Column tiles are narrow at batch 1 (16-32 programs per kernel at width 512) and widen with the batch up to
+`WIDE_TILE` (`_column_tile`), since each column tile re-reads its program's whole input.
 
 With `SPLIT_QKV` (or `adaln_block(..., split_qkv=True)`) kernel 1 is two: the q/k/v projection over 3D / out_tile
 column tiles (more programs at batch 1 than the heads), then attention alone, grid (B, heads). With `ROW_TILE`
@@ -40,6 +43,8 @@ TILE = 64            # default width of the K and N tiles every kernel loops ove
 SPLIT_QKV = False    # default layout: q/k/v projections inside the attention kernel (True: a kernel of their own)
 OUT_TILE = None      # default column tile of the kernels that write width D (None: `_out_tile`'s rule)
 ROW_TILE = None      # default token rows per program (None: all of them)
+WIDE_TILE = 128      # the widest column tile the default rule picks (at large batch)
+TARGET_PROGRAMS = 264  # programs per kernel the default column tiles aim for: two per SM of an H100 (132 SMs)
 LN_EPS = 1e-5        # nn.layer_norm's default
 _NEG = -1e30         # softmax mask value for padded keys (finite: exp underflows to exactly 0)
 
@@ -229,12 +234,26 @@ def _call(kernel, grid, operands, kinds, out, *, interpret, num_warps, row_tile=
         interpret=interpret)(*operands)
 
 
-def _out_tile(tile: int, d: int, out_tile: int | None = None) -> int:
-    """Column tile of the kernels that write width d: out_tile, else `OUT_TILE`, else narrower than `tile` so that
-    d = 512 still spreads over 16 programs (each reads its whole [Tp, K] input; the matmul is too small to fill
-    the card otherwise)."""
+def _out_tile(tile: int, d: int, out_tile: int | None = None, batch: int = 1) -> int:
+    """Column tile of the kernels that write width d: out_tile, else `OUT_TILE`, else `_column_tile` from a base
+    narrower than `tile`, so that d = 512 still spreads over 16 programs at batch 1 (each reads its whole
+    [Tp, K] input; the matmul is too small to fill the card otherwise)."""
     out_tile = OUT_TILE if out_tile is None else out_tile
-    return max(16, min(tile, d // 16)) if out_tile is None else out_tile
+    return _column_tile(max(16, min(tile, d // 16)), d, batch) if out_tile is None else out_tile
+
+
+def _column_tile(base: int, width: int, batch: int) -> int:
+    """base, widened (up to WIDE_TILE, dividing width) while batch x width / tile still gives TARGET_PROGRAMS
+    programs: every column tile re-reads the program's whole input, so at large batch narrow tiles multiply the
+    activation traffic (at 1,024 worlds, 32-column tiles of linear2 re-read its 0.5 GB input 16 times a block)."""
+    n = base
+    while 2 * n <= WIDE_TILE and width % (2 * n) == 0 and batch * (width // (2 * n)) >= TARGET_PROGRAMS:
+        n *= 2
+    return n
+
+
+def _warps(n_tile: int) -> int:
+    return 8 if n_tile >= 128 else 4   # a [Tp, 128] f32 accumulator is 128 registers a thread at four warps
 
 
 def _norm_refs(refs, has_norm):
@@ -264,7 +283,7 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
     ffn_w = params["linear1"]["w"].shape[1]
     tile = pick_tile(d, ffn_w) if tile is None else tile
     split_qkv = SPLIT_QKV if split_qkv is None else split_qkv
-    n_tile = _out_tile(tile, d, out_tile)
+    n_tile = _out_tile(tile, d, out_tile, b)
     row_tile = ROW_TILE if row_tile is None else row_tile
     rt = tp if row_tile is None else row_tile
     if tp != padded_tokens(t_valid):
@@ -308,7 +327,7 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
         proj = rcall(functools.partial(_proj_kernel, row=shift_row, has_norm=bool(n1), dtype=dtype, tile=tile,
                                        n_tile=n_tile, gelu=False),
                      grid(3 * d // n_tile), ops, lead + whole[:len(ops) - 2],
-                     jax.ShapeDtypeStruct((b, tp, 3 * d), dtype), num_warps=4)
+                     jax.ShapeDtypeStruct((b, tp, 3 * d), dtype), num_warps=_warps(n_tile))
         attn = rcall(functools.partial(_attn_core_kernel, t_valid=t_valid, dh=dh), grid(heads), [proj], ["batch"],
                      jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
     else:  # all rows in one program: its k and v need every row
@@ -321,16 +340,17 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
     out_kinds = lead[:1] + lead
     x1 = rcall(functools.partial(_out_kernel, gate_row=shift_row + 2, tile=tile, n_tile=n_tile), grid(d // n_tile),
                [attn, x_BTD, plan_BMD, w(sa["out"]), bias(sa["out"])], out_kinds + whole[:2],
-               jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
+               jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=_warps(n_tile))
     n2 = norm_ops("norm2")
     ops = [x1, plan_BMD, *n2, w(params["linear1"]), bias(params["linear1"])]
+    h_tile = _column_tile(tile, ffn_w, b)
     hid = rcall(functools.partial(_proj_kernel, row=shift_row + 3, has_norm=bool(n2), dtype=dtype, tile=tile,
-                                  n_tile=tile, gelu=True),
-                grid(ffn_w // tile), ops, lead + whole[:len(ops) - 2],
-                jax.ShapeDtypeStruct((b, tp, ffn_w), dtype), num_warps=4)
+                                  n_tile=h_tile, gelu=True),
+                grid(ffn_w // h_tile), ops, lead + whole[:len(ops) - 2],
+                jax.ShapeDtypeStruct((b, tp, ffn_w), dtype), num_warps=_warps(h_tile))
     return rcall(functools.partial(_out_kernel, gate_row=shift_row + 5, tile=tile, n_tile=n_tile), grid(d // n_tile),
                  [hid, x1, plan_BMD, w(params["linear2"]), bias(params["linear2"])], out_kinds + whole[:2],
-                 jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
+                 jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=_warps(n_tile))
 
 
 def _tile_reason(n: int, of: int, what: str, of_what: str) -> str | None:
@@ -439,7 +459,7 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
     tp, a_pad = padded_tokens(t), padded_tokens(a)
     tile = pick_tile(d, net["decoder"][0]["linear1"]["w"].shape[1])
     split_qkv = SPLIT_QKV if split_qkv is None else split_qkv
-    n_tile = _out_tile(tile, d, out_tile)
+    n_tile = _out_tile(tile, d, out_tile, b)
     # the small action-side weights padded once: zero rows/columns keep the padded action lanes at exactly 0
     fc1, fc2, lin = net["ac_proj"]["fc1"], net["ac_proj"]["fc2"], net["eps_out"]["linear"]
     w1, b1 = _pad_to(fc1["w"].astype(dtype), (a_pad, a_pad)), _pad_to(fc1["b"].astype(dtype), (a_pad,))
@@ -464,7 +484,7 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
                             out_tile=n_tile, row_tile=row_tile, interpret=interpret)
         ops = [h, plan_k, x, coef, k[None], lw, lb, w1, b1, w2, b2, pos]
         x, tok = _call(step, (b, d // n_tile), ops, ["batch"] * 3 + ["whole"] * (len(ops) - 3), step_out,
-                       interpret=interpret, num_warps=4)
+                       interpret=interpret, num_warps=_warps(n_tile))
         return (x, tok), None
 
     x0 = _pad_to(x_T_BTA.astype(jnp.float32), (b, tp, a_pad))

@@ -97,6 +97,29 @@ def test_bad_shapes_get_named_errors():
     assert fused_decoder.unsupported_reason(512, 8, 2048) is None
     assert "multiples of the tile" in fused_decoder.unsupported_reason(80, 5, 160, tile=32)
     assert fused_decoder.pick_tile(512, 2048) == 64 and fused_decoder.pick_tile(96, 192) == 32
+
+
+def test_column_tiles_widen_with_the_batch():
+    """Narrow at batch 1 (programs for the SMs), wide at rollout batches (fewer re-reads of each input)."""
+    out = [fused_decoder._out_tile(64, 512, None, b) for b in (1, 16, 64, 1024)]
+    assert out == [32, 32, 64, 128]
+    assert [fused_decoder._column_tile(64, 2048, b) for b in (1, 16, 33, 1024)] == [64, 64, 128, 128]
+    assert fused_decoder._column_tile(16, 80, 1024) == 16   # 32 does not divide 80
+    assert fused_decoder._out_tile(64, 512, 16, 1024) == 16  # an explicit tile wins
+
+
+def test_wide_column_tiles_give_the_same_block(monkeypatch):
+    """The large-batch tiles (one program per batch row and kernel here), against the XLA block."""
+    monkeypatch.setattr(fused_decoder, "TARGET_PROGRAMS", 1)
+    monkeypatch.setattr(fused_decoder, "WIDE_TILE", 128)
+    p = _block(jnp.float32)
+    x, plan = _inputs(jnp.float32)
+    assert fused_decoder._out_tile(64, D, None, B) == D and fused_decoder._column_tile(64, FFN, B) == FFN
+    ref = dit_decoder.adaln_body(p, x, tuple(plan[:, 1 + j] for j in range(6)), heads=HEADS, rate=0.0, key=None,
+                                 train=False)
+    out = jax.jit(lambda p, x, plan: fused_decoder.adaln_block(p, x, plan, 1, heads=HEADS, t_valid=T))(
+        p, _pad(x), plan)[:, :T]
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-5 * max(1.0, float(np.abs(ref).max())))
     assert [fused_decoder.padded_tokens(t) for t in (1, 16, 17, 100)] == [16, 16, 32, 128]
 
 
