@@ -38,7 +38,7 @@ for s in $steps; do
     latency) run latency 400 python benchmarks/latency.py --reference "$REF" --out "$OUT/latency" --parallel 8 --setup-timeout 300; rm -rf "$OUT/latency/logs"; cat "$OUT"/latency/latency.md >> "$md" 2>/dev/null ;;
     parity) run parity 90 python benchmarks/parity_dit_policy.py --reference "$REF" --device cuda --out "$OUT/parity.md"; cat "$OUT/parity.md" >> "$md" 2>/dev/null ;;
     rollout) run rollout 480 python benchmarks/rollout.py --out "$OUT/rollout" --parallel 6 --setup-timeout 330; rm -rf "$OUT/rollout/logs"; cat "$OUT"/rollout/rollout.md >> "$md" 2>/dev/null ;;
-    fused) run fused 150 python benchmarks/fused_block.py --out "$OUT/fused"; cat "$OUT/fused/fused_block.md" >> "$md" 2>/dev/null ;;
+    fused) run fused 240 python benchmarks/fused_block.py --out "$OUT/fused"; cat "$OUT/fused/fused_block.md" >> "$md" 2>/dev/null ;;
     franka) run franka 300 python -m pytest -m slow -q -s -p no:cacheprovider tests/test_franka.py ;;
     suite) run suite 570 python benchmarks/suite.py --out "$OUT/suite" --reference "$REF" --parallel 6 --setup-timeout 300 --budget-s 330; rm -rf "$OUT/suite/logs"; cat "$OUT"/suite/*.md >> "$md" 2>/dev/null ;;
     *) echo "unknown step $s" ;;
