@@ -234,6 +234,11 @@ def _call(kernel, grid, operands, kinds, out, *, interpret, num_warps, row_tile=
         interpret=interpret)(*operands)
 
 
+def _kinds(ops, *lead):
+    """`_call`'s operand kinds: the leading operands as named, every operand after them (the weights) whole."""
+    return [*lead] + ["whole"] * (len(ops) - len(lead))
+
+
 def _out_tile(tile: int, d: int, out_tile: int | None = None, batch: int = 1) -> int:
     """Column tile of the kernels that write width d: out_tile, else `OUT_TILE`, else `_column_tile` from a base
     narrower than `tile`, so that d = 512 still spreads over 16 programs at batch 1 (each reads its whole
@@ -315,8 +320,6 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
     rows = tp // rt
     call = functools.partial(_call, interpret=interpret)
     rcall = functools.partial(_call, interpret=interpret, row_tile=rt)   # grid (B, columns, row tiles)
-    lead = ["rows", "batch"]   # x (or the attention output), then the plan
-    whole = ["whole"] * 8
 
     def grid(cols):
         return (b, cols, rows)
@@ -326,7 +329,7 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
         ops = [x_BTD, plan_BMD, *n1, w(qkv), bias(qkv)]
         proj = rcall(functools.partial(_proj_kernel, row=shift_row, has_norm=bool(n1), dtype=dtype, tile=tile,
                                        n_tile=n_tile, gelu=False),
-                     grid(3 * d // n_tile), ops, lead + whole[:len(ops) - 2],
+                     grid(3 * d // n_tile), ops, _kinds(ops, "rows", "batch"),
                      jax.ShapeDtypeStruct((b, tp, 3 * d), dtype), num_warps=_warps(n_tile))
         attn = rcall(functools.partial(_attn_core_kernel, t_valid=t_valid, dh=dh), grid(heads), [proj], ["batch"],
                      jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=4)
@@ -335,21 +338,22 @@ def adaln_block(params, x_BTD, plan_BMD, shift_row: int, *, heads: int, t_valid:
                bias(sa["v"])]
         attn = call(functools.partial(_attn_kernel, row=shift_row, t_valid=t_valid, dh=dh, has_norm=bool(n1),
                                       dtype=dtype, tile=tile),
-                    (b, heads), ops, ["batch", "batch"] + whole[:len(ops) - 2],
+                    (b, heads), ops, _kinds(ops, "batch", "batch"),
                     jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=8)
-    out_kinds = lead[:1] + lead
+    ops = [attn, x_BTD, plan_BMD, w(sa["out"]), bias(sa["out"])]
     x1 = rcall(functools.partial(_out_kernel, gate_row=shift_row + 2, tile=tile, n_tile=n_tile), grid(d // n_tile),
-               [attn, x_BTD, plan_BMD, w(sa["out"]), bias(sa["out"])], out_kinds + whole[:2],
+               ops, _kinds(ops, "rows", "rows", "batch"),
                jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=_warps(n_tile))
     n2 = norm_ops("norm2")
     ops = [x1, plan_BMD, *n2, w(params["linear1"]), bias(params["linear1"])]
     h_tile = _column_tile(tile, ffn_w, b)
     hid = rcall(functools.partial(_proj_kernel, row=shift_row + 3, has_norm=bool(n2), dtype=dtype, tile=tile,
                                   n_tile=h_tile, gelu=True),
-                grid(ffn_w // h_tile), ops, lead + whole[:len(ops) - 2],
+                grid(ffn_w // h_tile), ops, _kinds(ops, "rows", "batch"),
                 jax.ShapeDtypeStruct((b, tp, ffn_w), dtype), num_warps=_warps(h_tile))
+    ops = [hid, x1, plan_BMD, w(params["linear2"]), bias(params["linear2"])]
     return rcall(functools.partial(_out_kernel, gate_row=shift_row + 5, tile=tile, n_tile=n_tile), grid(d // n_tile),
-                 [hid, x1, plan_BMD, w(params["linear2"]), bias(params["linear2"])], out_kinds + whole[:2],
+                 ops, _kinds(ops, "rows", "rows", "batch"),
                  jax.ShapeDtypeStruct((b, tp, d), dtype), num_warps=_warps(n_tile))
 
 
@@ -483,7 +487,7 @@ def ddim_sample(net, plan_KBMD, x_T_BTA, schedule, ts, ts_prev, *, heads: int, c
             h = adaln_block(p, h, plan_k, n_mod * i, heads=heads, t_valid=t, tile=tile, split_qkv=split_qkv,
                             out_tile=n_tile, row_tile=row_tile, interpret=interpret)
         ops = [h, plan_k, x, coef, k[None], lw, lb, w1, b1, w2, b2, pos]
-        x, tok = _call(step, (b, d // n_tile), ops, ["batch"] * 3 + ["whole"] * (len(ops) - 3), step_out,
+        x, tok = _call(step, (b, d // n_tile), ops, _kinds(ops, "batch", "batch", "batch"), step_out,
                        interpret=interpret, num_warps=_warps(n_tile))
         return (x, tok), None
 

@@ -97,6 +97,7 @@ def test_bad_shapes_get_named_errors():
     assert fused_decoder.unsupported_reason(512, 8, 2048) is None
     assert "multiples of the tile" in fused_decoder.unsupported_reason(80, 5, 160, tile=32)
     assert fused_decoder.pick_tile(512, 2048) == 64 and fused_decoder.pick_tile(96, 192) == 32
+    assert [fused_decoder.padded_tokens(t) for t in (1, 16, 17, 100)] == [16, 16, 32, 128]
 
 
 def test_column_tiles_widen_with_the_batch():
@@ -120,7 +121,6 @@ def test_wide_column_tiles_give_the_same_block(monkeypatch):
     out = jax.jit(lambda p, x, plan: fused_decoder.adaln_block(p, x, plan, 1, heads=HEADS, t_valid=T))(
         p, _pad(x), plan)[:, :T]
     np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=1e-5 * max(1.0, float(np.abs(ref).max())))
-    assert [fused_decoder.padded_tokens(t) for t in (1, 16, 17, 100)] == [16, 16, 32, 128]
 
 
 # ----------------------------------------------------------------------------------------------- the policy
