@@ -17,6 +17,7 @@ from envs.tasks.pen_uncap import PenUncap
 from envs.tasks.pick_place import PickPlace
 from envs.tasks.sushi_cut import SushiCut
 from tests.isolated import expert_rollout
+from tests.simcheck import OUTCOME, QPOS, QVEL, aloha_wiggle, assert_matches_c, assert_nan_isolated, mjdata_from_world
 
 BATCH = 4
 SETTLE_STEPS = 10
@@ -151,48 +152,20 @@ def test_success_rule_is_language_grounded(pp):
 
 def test_mjx_step_matches_mujoco_c(task):
     env, step, state = task["env"], task["step"], task["settled"]
-    m = env.mj_model
-    d = mujoco.MjData(m)
-    w = 0
-    d.qpos[:] = np.asarray(state.data.qpos[w], np.float64)
-    d.qvel[:] = np.asarray(state.data.qvel[w], np.float64)
-    d.qacc_warmstart[:] = np.asarray(state.data.qacc_warmstart[w], np.float64)
-    d.mocap_pos[:] = np.asarray(state.data.mocap_pos[w], np.float64)
-    d.mocap_quat[:] = np.asarray(state.data.mocap_quat[w], np.float64)
-    d.userdata[:] = np.asarray(state.data.userdata[w], np.float64)
-    d.time = float(state.data.time[w])
-    base = np.asarray(task["hold"][w])
+    world = 0
+    d = mjdata_from_world(env, state, world)
     s = state
     for k in range(50):
-        action = base.copy()
-        action[[0, 1, 2, 7, 8, 9]] += 0.3 * np.sin(0.1 * k) * np.array([1, 0.5, -0.5, -1, 0.5, -0.5])
-        action[[6, 13]] = 0.5 + 0.5 * np.sin(0.2 * k)
+        action = aloha_wiggle(task["hold"][world], k)
         s = step(s, jnp.broadcast_to(jnp.asarray(action, jnp.float32), (BATCH, 14)))
         d.ctrl[:] = np.asarray(env._ctrl(jnp.asarray(action, jnp.float32)), np.float64)
         for _ in range(env.n_substeps):
-            mujoco.mj_step(m, d)
-    assert np.abs(d.qpos[:16] - np.asarray(state.data.qpos[w, :16])).max() > 0.1
-    err = np.abs(np.asarray(s.data.qpos[w], np.float64) - d.qpos)
-    print(f"{env.name}: max |qpos_mjx - qpos_c| over 50 control steps = {err.max():.2e}")
-    assert err.max() < MJX_VS_C_ATOL, err
+            mujoco.mj_step(env.mj_model, d)
+    assert_matches_c(env, state, s, d, world, moving=16, atol=MJX_VS_C_ATOL)
 
 
 def test_nan_in_one_world_is_isolated(task):
-    step, state, hold = task["step"], task["settled"], task["hold"]
-    bad = 2
-    dirty = state.replace(data=state.data.replace(qpos=state.data.qpos.at[bad, 2].set(jnp.nan)))
-    clean_s, dirty_s = state, dirty
-    for _ in range(3):
-        clean_s, dirty_s = step(clean_s, hold), step(dirty_s, hold)
-    others = np.arange(BATCH) != bad
-    for name, get in [("qpos", lambda s: s.data.qpos), ("qvel", lambda s: s.data.qvel),
-                      ("reward", lambda s: s.reward), ("success", lambda s: s.success), ("done", lambda s: s.done)]:
-        np.testing.assert_array_equal(np.asarray(get(dirty_s))[others], np.asarray(get(clean_s))[others], err_msg=name)
-    assert bool(dirty_s.info["diverged"][bad]) and bool(dirty_s.done[bad]) and float(dirty_s.success[bad]) == 0.0
-    for leaf in jax.tree_util.tree_leaves(dirty_s):
-        leaf = np.asarray(leaf)
-        if np.issubdtype(leaf.dtype, np.floating):
-            assert np.all(np.isfinite(leaf[bad]))
+    assert_nan_isolated(task["step"], task["settled"], task["hold"], bad=2, batch=BATCH, fields=(QPOS, QVEL) + OUTCOME)
 
 
 def test_pen_reset_range_and_detent(pen):

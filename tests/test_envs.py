@@ -9,6 +9,8 @@ import pytest
 import envs
 from envs import aloha
 from envs.tasks import insertion, transfer_cube
+from tests.simcheck import (OUTCOME, PROPRIO, QPOS, QVEL, aloha_wiggle, assert_matches_c, assert_nan_isolated,
+                            mjdata_from_world)
 
 ALOHA_TASKS = ("aloha_transfer_cube", "aloha_insertion")
 BATCH = 8
@@ -100,51 +102,21 @@ def test_objects_rest_on_table(task):
 def test_mjx_step_matches_mujoco_c(task):
     """50 control steps of a moving arm from the same state: MJX vs mj_step agree within tolerance."""
     env, step, state = task["env"], task["step"], task["settled"]
-    m = env.mj_model
-    d = mujoco.MjData(m)
     world = 0
-    d.qpos[:] = np.asarray(state.data.qpos[world], np.float64)
-    d.qvel[:] = np.asarray(state.data.qvel[world], np.float64)
-    d.qacc_warmstart[:] = np.asarray(state.data.qacc_warmstart[world], np.float64)
-    d.time = float(state.data.time[world])
-    base = np.asarray(task["hold"][world])
+    d = mjdata_from_world(env, state, world)
     s = state
     for k in range(50):
-        action = base.copy()
-        action[[0, 1, 2, 7, 8, 9]] += 0.3 * np.sin(0.1 * k) * np.array([1, 0.5, -0.5, -1, 0.5, -0.5])
-        action[[6, 13]] = 0.5 + 0.5 * np.sin(0.2 * k)
+        action = aloha_wiggle(task["hold"][world], k)
         s = step(s, jnp.broadcast_to(jnp.asarray(action, jnp.float32), (BATCH, 14)))
         d.ctrl[:] = np.asarray(env._ctrl(jnp.asarray(action, jnp.float32)), np.float64)
         for _ in range(env.n_substeps):
-            mujoco.mj_step(m, d)
-    q_mjx = np.asarray(s.data.qpos[world], np.float64)
-    arm_moved = np.abs(d.qpos[:16] - np.asarray(state.data.qpos[world, :16])).max()
-    assert arm_moved > 0.1, "the comparison must exercise real motion"
-    err = np.abs(q_mjx - d.qpos)
-    print(f"{env.name}: max |qpos_mjx - qpos_c| over 50 control steps = {err.max():.2e}")
-    assert err.max() < MJX_VS_C_ATOL, err
+            mujoco.mj_step(env.mj_model, d)
+    assert_matches_c(env, state, s, d, world, moving=16, atol=MJX_VS_C_ATOL)
 
 
 def test_nan_in_one_world_is_isolated(task):
-    env, step, state = task["env"], task["step"], task["settled"]
-    bad = 3
-    dirty = state.replace(data=state.data.replace(qpos=state.data.qpos.at[bad, 2].set(jnp.nan)))
-    clean_s, dirty_s = state, dirty
-    for _ in range(3):
-        clean_s = step(clean_s, task["hold"])
-        dirty_s = step(dirty_s, task["hold"])
-    others = np.arange(BATCH) != bad
-    for name, get in [("qpos", lambda s: s.data.qpos), ("qvel", lambda s: s.data.qvel),
-                      ("proprio", lambda s: s.obs["proprio"]), ("reward", lambda s: s.reward),
-                      ("success", lambda s: s.success), ("done", lambda s: s.done)]:
-        np.testing.assert_array_equal(np.asarray(get(dirty_s))[others], np.asarray(get(clean_s))[others], err_msg=name)
-    assert bool(dirty_s.info["diverged"][bad]) and bool(dirty_s.done[bad]) and float(dirty_s.success[bad]) == 0.0
-    assert not np.any(np.asarray(dirty_s.info["diverged"])[others])
-    # The diverged world is frozen at a sanitised state: no NaN left anywhere in it.
-    for leaf in jax.tree_util.tree_leaves(dirty_s):
-        leaf = np.asarray(leaf)
-        if np.issubdtype(leaf.dtype, np.floating):
-            assert np.all(np.isfinite(leaf[bad]))
+    assert_nan_isolated(task["step"], task["settled"], task["hold"], bad=3, batch=BATCH,
+                        fields=(QPOS, QVEL, PROPRIO) + OUTCOME)
 
 
 def test_kinematics_match_mujoco():

@@ -10,6 +10,7 @@ import pytest
 import envs
 from envs import experts, experts_franka, franka
 from envs.tasks import franka_toast, franka_wipe
+from tests.simcheck import CTRL, OUTCOME, PROPRIO, QPOS, QVEL, assert_matches_c, assert_nan_isolated, mjdata_from_world
 
 TASK_CLASSES = {"franka_toast": franka_toast.FrankaToast, "franka_wipe": franka_wipe.FrankaWipe}
 BATCH = 8
@@ -155,14 +156,8 @@ def test_kinematics_match_mujoco(task):
 def test_mjx_step_matches_mujoco_c(task):
     """50 control steps of a moving arm from the same state: MJX vs mj_step agree within tolerance."""
     env, step, state = task["env"], task["step"], task["settled"]
-    m = env.mj_model
-    d = mujoco.MjData(m)
     world = 0
-    d.qpos[:] = np.asarray(state.data.qpos[world], np.float64)
-    d.qvel[:] = np.asarray(state.data.qvel[world], np.float64)
-    d.ctrl[:] = np.asarray(state.data.ctrl[world], np.float64)
-    d.qacc_warmstart[:] = np.asarray(state.data.qacc_warmstart[world], np.float64)
-    d.time = float(state.data.time[world])
+    d = mjdata_from_world(env, state, world)
     s = state
     for k in range(50):
         action = np.array([0.15 * np.sin(0.1 * k), 0.15 * np.cos(0.1 * k), -0.05, 0.0, 0.0, 0.4 * np.sin(0.15 * k),
@@ -172,34 +167,14 @@ def test_mjx_step_matches_mujoco_c(task):
                                     jnp.asarray(d.ctrl, jnp.float32), jnp.asarray(action), env.control_dt)
         d.ctrl[:] = np.asarray(ctrl, np.float64)
         for _ in range(env.n_substeps):
-            mujoco.mj_step(m, d)
-    q_mjx = np.asarray(s.data.qpos[world], np.float64)
-    assert np.abs(d.qpos[:7] - np.asarray(state.data.qpos[world, :7])).max() > 0.1, "must exercise real motion"
-    err = np.abs(q_mjx - d.qpos)
-    print(f"{env.name}: max |qpos_mjx - qpos_c| over 50 control steps = {err.max():.2e}")
-    assert err.max() < MJX_VS_C_ATOL, err
+            mujoco.mj_step(env.mj_model, d)
+    assert_matches_c(env, state, s, d, world, moving=7, atol=MJX_VS_C_ATOL)
 
 
 def test_nan_in_one_world_is_isolated(task):
-    env, step, state = task["env"], task["step"], task["settled"]
-    bad = 3
-    dirty = state.replace(data=state.data.replace(qpos=state.data.qpos.at[bad, 2].set(jnp.nan)))
     action = jnp.tile(jnp.array([0.05, 0.0, 0.0, 0.0, 0.0, 0.1, 0.5]), (BATCH, 1))
-    clean_s, dirty_s = state, dirty
-    for _ in range(3):
-        clean_s = step(clean_s, action)
-        dirty_s = step(dirty_s, action)
-    others = np.arange(BATCH) != bad
-    for name, get in [("qpos", lambda s: s.data.qpos), ("qvel", lambda s: s.data.qvel),
-                      ("ctrl", lambda s: s.data.ctrl), ("proprio", lambda s: s.obs["proprio"]),
-                      ("reward", lambda s: s.reward), ("success", lambda s: s.success), ("done", lambda s: s.done)]:
-        np.testing.assert_array_equal(np.asarray(get(dirty_s))[others], np.asarray(get(clean_s))[others], err_msg=name)
-    assert bool(dirty_s.info["diverged"][bad]) and bool(dirty_s.done[bad]) and float(dirty_s.success[bad]) == 0.0
-    assert not np.any(np.asarray(dirty_s.info["diverged"])[others])
-    for leaf in jax.tree_util.tree_leaves(dirty_s):
-        leaf = np.asarray(leaf)
-        if np.issubdtype(leaf.dtype, np.floating):
-            assert np.all(np.isfinite(leaf[bad]))
+    assert_nan_isolated(task["step"], task["settled"], action, bad=3, batch=BATCH,
+                        fields=(QPOS, QVEL, CTRL, PROPRIO) + OUTCOME)
 
 
 def _world(state, i=0):

@@ -1,0 +1,69 @@
+"""Checks every MJX task shares in its tests: agreement with MuJoCo C, and a NaN kept inside its own world.
+
+The ALOHA tasks (tests/test_envs.py, tests/test_aloha_tasks.py) and the Franka tasks (tests/test_franka.py)
+run the same two checks on their own fixtures; the checks live here once.
+"""
+
+import jax
+import mujoco
+import numpy as np
+
+# MJX state fields copied into MuJoCo C's MjData to start both from one world's state (empty ones are no-ops).
+_COPIED = ("qpos", "qvel", "ctrl", "qacc_warmstart", "mocap_pos", "mocap_quat", "userdata")
+
+
+def mjdata_from_world(env, state, world):
+    """A float64 MjData holding world `world` of a batched MJX env state."""
+    d = mujoco.MjData(env.mj_model)
+    for name in _COPIED:
+        getattr(d, name)[:] = np.asarray(getattr(state.data, name)[world], np.float64)
+    d.time = float(state.data.time[world])
+    return d
+
+
+def aloha_wiggle(base, k):
+    """Control step k of a smooth two-arm motion around the joint targets `base` (14,): both grippers cycle."""
+    action = np.array(base, copy=True)
+    action[[0, 1, 2, 7, 8, 9]] += 0.3 * np.sin(0.1 * k) * np.array([1, 0.5, -0.5, -1, 0.5, -0.5])
+    action[[6, 13]] = 0.5 + 0.5 * np.sin(0.2 * k)
+    return action
+
+
+def assert_matches_c(env, start, end, d, world, *, moving, atol):
+    """MJX's `end` state equals MuJoCo C's `d` after the same steps from `start`, and the robot really moved.
+
+    moving: how many leading qpos entries are the robot's (a comparison of a robot standing still is no test).
+    """
+    moved = np.abs(d.qpos[:moving] - np.asarray(start.data.qpos[world, :moving])).max()
+    assert moved > 0.1, f"the comparison must exercise real motion (moved {moved:.3f})"
+    err = np.abs(np.asarray(end.data.qpos[world], np.float64) - d.qpos)
+    print(f"{env.name}: max |qpos_mjx - qpos_c| over the steps = {err.max():.2e}")
+    assert err.max() < atol, err
+
+
+def assert_nan_isolated(step, state, action, *, bad, batch, fields):
+    """A NaN put into world `bad`'s qpos leaves every other world bit-identical and freezes `bad` as diverged.
+
+    fields: (name, getter) pairs compared across the clean and the dirty run, e.g. ("qpos", lambda s: s.data.qpos).
+    """
+    dirty = state.replace(data=state.data.replace(qpos=state.data.qpos.at[bad, 2].set(np.nan)))
+    clean_s, dirty_s = state, dirty
+    for _ in range(3):
+        clean_s, dirty_s = step(clean_s, action), step(dirty_s, action)
+    others = np.arange(batch) != bad
+    for name, get in fields:
+        np.testing.assert_array_equal(np.asarray(get(dirty_s))[others], np.asarray(get(clean_s))[others], err_msg=name)
+    assert bool(dirty_s.info["diverged"][bad]) and bool(dirty_s.done[bad]) and float(dirty_s.success[bad]) == 0.0
+    assert not np.any(np.asarray(dirty_s.info["diverged"])[others])
+    # The diverged world is frozen at a sanitised state: no NaN left anywhere in it.
+    for leaf in jax.tree_util.tree_leaves(dirty_s):
+        leaf = np.asarray(leaf)
+        if np.issubdtype(leaf.dtype, np.floating):
+            assert np.all(np.isfinite(leaf[bad]))
+
+
+QPOS = ("qpos", lambda s: s.data.qpos)
+QVEL = ("qvel", lambda s: s.data.qvel)
+CTRL = ("ctrl", lambda s: s.data.ctrl)
+PROPRIO = ("proprio", lambda s: s.obs["proprio"])
+OUTCOME = (("reward", lambda s: s.reward), ("success", lambda s: s.success), ("done", lambda s: s.done))
