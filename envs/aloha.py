@@ -8,14 +8,12 @@ gripper opening normalised to [0, 1] (0 closed, 1 open) with ACT's puppet-grippe
 from __future__ import annotations
 
 import dataclasses
-import os
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
 
-ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 ARMS = ("left", "right")
 JOINT_NAMES = ("waist", "shoulder", "elbow", "forearm_roll", "wrist_angle", "wrist_rotate")
 ARM_BODIES = ("shoulder_link", "upper_arm_link", "upper_forearm_link", "lower_forearm_link",
@@ -36,14 +34,6 @@ def gripper_normalize(finger_pos):
 def gripper_unnormalize(opening):
     """Opening in [0, 1] -> finger slide target (m)."""
     return opening * (GRIPPER_OPEN - GRIPPER_CLOSE) + GRIPPER_CLOSE
-
-
-def load_model(task_xml: str) -> mujoco.MjModel:
-    """Loads `envs/assets/<task_xml>` (which includes the robot) as an MjModel."""
-    path = os.path.join(ASSETS, task_xml)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"MJCF {path!r} not found; expected one of {sorted(os.listdir(ASSETS))}")
-    return mujoco.MjModel.from_xml_path(path)
 
 
 def action_to_ctrl(action_14):
@@ -209,7 +199,7 @@ class AlohaEnv(core.Env):
     xml: str = ""
 
     def __init__(self, **kw):
-        super().__init__(load_model(self.xml), **kw)
+        super().__init__(core.load_model(self.xml), **kw)
         m = self.mj_model
         self.kinematics = {arm: ArmKinematics.from_model(m, arm) for arm in ARMS}
         self.ee_site = {arm: m.site(f"{arm}/ee").id for arm in ARMS}

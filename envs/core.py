@@ -7,6 +7,7 @@ both pure and jit-able; batch them with `jax.vmap`. The static `mjx.Model` lives
 from __future__ import annotations
 
 import dataclasses
+import os
 from typing import Any, Callable
 
 import jax
@@ -34,6 +35,16 @@ class EnvState:
 
 jax.tree_util.register_dataclass(
     EnvState, data_fields=["data", "obs", "reward", "done", "success", "metrics", "info"], meta_fields=[])
+
+ASSETS = os.path.join(os.path.dirname(__file__), "assets")
+
+
+def load_model(task_xml: str) -> mujoco.MjModel:
+    """Loads `envs/assets/<task_xml>` (which includes its robot's MJCF) as an MjModel."""
+    path = os.path.join(ASSETS, task_xml)
+    if not os.path.exists(path):
+        raise FileNotFoundError(f"MJCF {path!r} not found; expected one of {sorted(os.listdir(ASSETS))}")
+    return mujoco.MjModel.from_xml_path(path)
 
 
 def contact_arrays(data):

@@ -13,7 +13,6 @@ Control at 20 Hz: 10 physics steps of 5 ms.
 from __future__ import annotations
 
 import dataclasses
-import os
 
 import jax
 import jax.numpy as jnp
@@ -22,7 +21,6 @@ import numpy as np
 
 from envs import core
 
-ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 ROBOT = "franka"
 JOINT_NAMES = tuple(f"joint{i}" for i in range(1, 8))
 LINK_BODIES = tuple(f"link{i}" for i in range(1, 8))
@@ -45,14 +43,6 @@ PROPRIO_DIM = 17
 CONTROL_DT = 0.05
 # The hand pointing down with the fingers closing along world x: rotation of the home pose.
 DOWN_ROT = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]], np.float32)
-
-
-def load_model(task_xml: str) -> mujoco.MjModel:
-    """Loads `envs/assets/<task_xml>` (which includes franka_robot.xml) as an MjModel."""
-    path = os.path.join(ASSETS, task_xml)
-    if not os.path.exists(path):
-        raise FileNotFoundError(f"MJCF {path!r} not found; expected one of {sorted(os.listdir(ASSETS))}")
-    return mujoco.MjModel.from_xml_path(path)
 
 
 def _quat_to_mat(q):
@@ -210,7 +200,7 @@ class FrankaEnv(core.Env):
     home_noise = 0.05       # rad, uniform joint noise around HOME_Q at reset
 
     def __init__(self, **kw):
-        super().__init__(load_model(self.xml), **kw)
+        super().__init__(core.load_model(self.xml), **kw)
         m = self.mj_model
         self.kinematics = ArmKinematics.from_model(m)
         self.ee_site = m.site("ee").id
