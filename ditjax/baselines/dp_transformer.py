@@ -20,7 +20,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from ditjax import diffusion, nn, policy
+from ditjax import nn
 from ditjax.baselines import dp_unet
 from ditjax.baselines import obs as obs_lib
 from ditjax.dit_decoder import split_keys
@@ -158,37 +158,9 @@ def denoise(params, cfg, x_BTA, t_B, obs_tokens_BMD, *, key=None, train=False):
 # ----------------------------------------------------------------------------------------------- policy
 
 def make(cfg) -> Policy:
-    """Diffusion Policy (transformer) behind the Policy interface: cosine DDPM training, DDIM sampling."""
+    """Diffusion Policy (transformer) behind the Policy interface (`dp_unet.diffusion_policy`)."""
     check_config(cfg)
-    schedule = diffusion.cosine_schedule(cfg.train_timesteps)
-    dtype = policy.compute_dtype(cfg)
-
-    def loss_fn(params, batch, key, *, train: bool = True):
-        mask = obs_lib.check_batch(cfg, batch)
-        k_t, k_noise, k_obs, k_net = jax.random.split(key, 4)
-        # Padded steps hold the last valid action (as the DiT policy): the convolutions / attention then never
-        # read caller-chosen padding values, so masked steps get exactly zero gradient.
-        actions = policy.hold_padding(batch["actions"].astype(jnp.float32), mask)
-        t = jax.random.randint(k_t, (actions.shape[0],), 0, cfg.train_timesteps)
-        noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
-        x_t = diffusion.q_sample(schedule, actions, t, noise)
-        p = policy.inference_params(cfg, params)
-        obs_tokens = encode(p, cfg, batch, dtype, key=k_obs, train=train)
-        eps = denoise(p, cfg, x_t, t, obs_tokens, key=k_net, train=train)
-        loss = diffusion.masked_mse(eps, noise, mask)
-        return loss, {"loss": loss, "valid_fraction": mask.mean()}
-
-    def sample_fn(params, obs, key, *, steps=None):
-        n = policy.check_obs(cfg, obs, "obs")
-        steps = cfg.sample_steps if steps is None else int(steps)
-        p = policy.inference_params(cfg, params)
-        obs_tokens = encode(p, cfg, obs, dtype)  # once per call; only the time token changes per step
-        k_noise, k_steps = jax.random.split(key)
-        x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)
-
-        def eps_fn(x_t, t_B, _key):
-            return denoise(p, cfg, x_t, t_B, obs_tokens).astype(jnp.float32)
-
-        return diffusion.ddim_sample(eps_fn, schedule, x_T, k_steps, steps=steps)
-
-    return Policy(cfg, lambda key: init(key, cfg), loss_fn, sample_fn)
+    return dp_unet.diffusion_policy(
+        cfg, init,
+        lambda p, obs, dtype, *, key, train: encode(p, cfg, obs, dtype, key=key, train=train),
+        lambda p, x_t, t_B, tokens, *, key, train: denoise(p, cfg, x_t, t_B, tokens, key=key, train=train))

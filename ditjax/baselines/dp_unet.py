@@ -219,15 +219,19 @@ def global_cond(params, cfg, obs, dtype, *, key=None, train=False):
     return jnp.concatenate(parts, axis=-1)
 
 
-def make(cfg) -> Policy:
-    """Diffusion Policy (U-Net) behind the Policy interface: cosine DDPM training, DDIM sampling."""
-    check_config(cfg)
+def diffusion_policy(cfg, init_fn, condition, predict) -> Policy:
+    """A Diffusion Policy variant behind the Policy interface: cosine DDPM training, DDIM sampling.
+
+    condition(params, obs, dtype, *, key, train) -> the observation condition, computed once per call;
+    predict(params, x_t, t_B, cond, *, key, train) -> the predicted noise [B, chunk, A].
+    The caller checks its config first.
+    """
     schedule = diffusion.cosine_schedule(cfg.train_timesteps)
     dtype = policy.compute_dtype(cfg)
 
     def loss_fn(params, batch, key, *, train: bool = True):
         mask = obs_lib.check_batch(cfg, batch)
-        k_t, k_noise, k_prop = jax.random.split(key, 3)
+        k_t, k_noise, k_cond, k_net = jax.random.split(key, 4)
         # Padded steps hold the last valid action (as the DiT policy): the convolutions / attention then never
         # read caller-chosen padding values, so masked steps get exactly zero gradient.
         actions = policy.hold_padding(batch["actions"].astype(jnp.float32), mask)
@@ -235,8 +239,8 @@ def make(cfg) -> Policy:
         noise = jax.random.normal(k_noise, actions.shape, jnp.float32)
         x_t = diffusion.q_sample(schedule, actions, t, noise)
         p = policy.inference_params(cfg, params)
-        cond = global_cond(p, cfg, batch, dtype, key=k_prop, train=train)
-        eps = apply(p["noise_net"], x_t.astype(dtype), t, cond)
+        cond = condition(p, batch, dtype, key=k_cond, train=train)
+        eps = predict(p, x_t.astype(dtype), t, cond, key=k_net, train=train)
         loss = diffusion.masked_mse(eps, noise, mask)
         return loss, {"loss": loss, "valid_fraction": mask.mean()}
 
@@ -244,13 +248,22 @@ def make(cfg) -> Policy:
         n = policy.check_obs(cfg, obs, "obs")
         steps = cfg.sample_steps if steps is None else int(steps)
         p = policy.inference_params(cfg, params)
-        cond = global_cond(p, cfg, obs, dtype)  # computed once, reused by every denoising step
+        cond = condition(p, obs, dtype, key=None, train=False)  # once per call, reused by every denoising step
         k_noise, k_steps = jax.random.split(key)
         x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)
 
         def eps_fn(x_t, t_B, _key):
-            return apply(p["noise_net"], x_t.astype(dtype), t_B, cond).astype(jnp.float32)
+            return predict(p, x_t.astype(dtype), t_B, cond, key=None, train=False).astype(jnp.float32)
 
         return diffusion.ddim_sample(eps_fn, schedule, x_T, k_steps, steps=steps)
 
-    return Policy(cfg, lambda key: policy_init(key, cfg), loss_fn, sample_fn)
+    return Policy(cfg, lambda key: init_fn(key, cfg), loss_fn, sample_fn)
+
+
+def make(cfg) -> Policy:
+    """Diffusion Policy (U-Net) behind the Policy interface."""
+    check_config(cfg)
+    return diffusion_policy(
+        cfg, policy_init,
+        lambda p, obs, dtype, *, key, train: global_cond(p, cfg, obs, dtype, key=key, train=train),
+        lambda p, x_t, t_B, cond, *, key, train: apply(p["noise_net"], x_t, t_B, cond))
