@@ -11,23 +11,8 @@ DIR/latency.md.
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-
 import suite
 
 
-def main():
-    p = argparse.ArgumentParser()
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--reference", default=None)
-    p.add_argument("--batch", type=int, default=suite.FULL["lat_batch"], help="the large-batch rows")
-    p.add_argument("--smoke", action="store_true", help="toy sizes (CPU check)")
-    suite.add_harness_args(p)
-    a = p.parse_args()
-    scale = suite.SMOKE if a.smoke else dict(suite.FULL, lat_batch=a.batch)
-    suite.run_suite(["latency"], a.out, reference=a.reference, scale=scale, **suite.harness_kwargs(a))
-
-
 if __name__ == "__main__":
-    main()
+    suite.group_main("latency", "lat_batch", "the large-batch rows")

@@ -850,6 +850,19 @@ def harness_kwargs(a) -> dict:
                 hold=a.hold_file, end_s=a.end_s)
 
 
+def group_main(group: str, batch_key: str, batch_help: str) -> None:
+    """The command line of a one-group script (train_step.py, latency.py): --out, --reference, --batch, --smoke."""
+    p = argparse.ArgumentParser()
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--reference", default=None, help="dit-policy checkout to time beside ours")
+    p.add_argument("--batch", type=int, default=FULL[batch_key], help=batch_help)
+    p.add_argument("--smoke", action="store_true", help="toy sizes (CPU check)")
+    add_harness_args(p)
+    a = p.parse_args()
+    scale = SMOKE if a.smoke else dict(FULL, **{batch_key: a.batch})
+    run_suite([group], a.out, reference=a.reference, scale=scale, **harness_kwargs(a))
+
+
 def main():
     if serve_worker():
         return

@@ -11,23 +11,8 @@ the jaxpr, MFU against the bf16 matmul rate measured in the same call, peak memo
 
 from __future__ import annotations
 
-import argparse
-from pathlib import Path
-
 import suite
 
 
-def main():
-    p = argparse.ArgumentParser()
-    p.add_argument("--out", type=Path, required=True)
-    p.add_argument("--reference", default=None, help="dit-policy checkout to time beside ours")
-    p.add_argument("--batch", type=int, default=suite.FULL["batch"])
-    p.add_argument("--smoke", action="store_true", help="toy sizes (CPU check)")
-    suite.add_harness_args(p)
-    a = p.parse_args()
-    scale = suite.SMOKE if a.smoke else dict(suite.FULL, batch=a.batch)
-    suite.run_suite(["train"], a.out, reference=a.reference, scale=scale, **suite.harness_kwargs(a))
-
-
 if __name__ == "__main__":
-    main()
+    suite.group_main("train", "batch", "the training batch")
