@@ -45,6 +45,14 @@ def main():
               for k in keys]
     tp = fused_decoder.padded_tokens(T)
     rows = []
+
+    def write(rows):  # after every row, so a call cut short keeps what it measured
+        (a.out / "fused_block.md").write_text(
+            f"{jax.devices()[0].device_kind}: six dit_release decoder blocks (one DDIM step), bf16\n\n"
+            + markdown_table(rows, [("batch", "batch"), ("impl", "impl"), ("p50_us", "p50 us"), ("p99_us", "p99 us"),
+                                    ("kernels", "kernels/call"), ("busy_us", "GPU busy us/call"),
+                                    ("max_abs_diff", "max abs diff fused vs XLA"), ("max_abs", "max abs output"),
+                                    ("error", "error")]) + "\n")
     for b in a.batch:
         x = jax.random.normal(jax.random.key(1), (b, T, D)).astype(dtype)
         plan = (0.3 * jax.random.normal(jax.random.key(2), (b, 6 * BLOCKS + 2, D))).astype(dtype)
@@ -75,6 +83,7 @@ def main():
             except Exception as e:  # noqa: BLE001 - reported in the table
                 rows.append({**row, "error": f"{type(e).__name__}: {str(e).splitlines()[0][:160]}"})
                 print(rows[-1], flush=True)
+                write(rows)
                 continue
             t = time_calls(lambda: f(ps, x, plan), a.iters, warmup=10, sync=lambda o: o.block_until_ready())
             prof = kernel_profile(lambda: f(ps, x, plan), 20, tempfile.mkdtemp(prefix="fused_block_"))
@@ -82,13 +91,7 @@ def main():
                          "kernels": prof["kernels_per_call"], "busy_us": prof["busy_ms"] * 1e3,
                          "max_abs_diff": float(np.abs(out - ref).max())})
             print(rows[-1], flush=True)
-            (a.out / "fused_block.md").write_text(
-                f"{jax.devices()[0].device_kind}: six dit_release decoder blocks (one DDIM step), bf16\n\n"
-                + markdown_table(rows, [("batch", "batch"), ("impl", "impl"), ("p50_us", "p50 us"),
-                                        ("p99_us", "p99 us"), ("kernels", "kernels/call"),
-                                        ("busy_us", "GPU busy us/call"),
-                                        ("max_abs_diff", "max abs diff fused vs XLA"),
-                                        ("max_abs", "max abs output"), ("error", "error")]) + "\n")
+            write(rows)
 
 
 if __name__ == "__main__":
