@@ -18,6 +18,7 @@ import pytest
 
 import ditjax
 from ditjax.baselines import BASELINE_PRESETS, act, dp_transformer, dp_unet, make_baseline, spatial_softmax
+from tests.policycheck import adamw_step_with_action_grads
 
 NAMES = ("tiny_act", "tiny_dp_unet", "tiny_dp_transformer")
 CAMERA = "cam_high"
@@ -57,16 +58,7 @@ def setup(request):
     lr, steps = OVERFIT[name]
     opt = optax.adamw(lr)
 
-    @jax.jit
-    def step(params, opt_state, batch, key):
-        def loss_of(params, actions):
-            return policy.loss(params, {**batch, "actions": actions}, key)
-
-        (loss, metrics), (g_params, g_actions) = jax.value_and_grad(loss_of, argnums=(0, 1), has_aux=True)(
-            params, batch["actions"])
-        updates, opt_state = opt.update(g_params, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss, metrics, g_actions
-
+    step = adamw_step_with_action_grads(policy, opt)
     sample = jax.jit(policy.sample, static_argnames="steps")
     return types.SimpleNamespace(name=name, cfg=cfg, policy=policy, params=params, batch=batch, step=step,
                                  opt=opt, steps=steps, sample=sample, first=None)

@@ -12,6 +12,7 @@ import pytest
 
 import ditjax
 from ditjax import policy as policy_lib
+from tests.policycheck import adamw_step_with_action_grads
 
 CAM = "cam_high"
 B = 2
@@ -42,16 +43,7 @@ def tiny():
     params = init(jax.random.PRNGKey(0))
     opt = optax.adamw(3e-3)
 
-    @jax.jit
-    def step(params, opt_state, batch, key):
-        """One AdamW step; also returns d loss / d batch['actions'] (one compiled function for both tests)."""
-        def f(p, actions):
-            return pol.loss(p, {**batch, "actions": actions}, key)
-        (loss, metrics), (g_params, g_actions) = jax.value_and_grad(f, argnums=(0, 1), has_aux=True)(
-            params, batch["actions"])
-        updates, opt_state = opt.update(g_params, opt_state, params)
-        return optax.apply_updates(params, updates), opt_state, loss, metrics, g_actions
-
+    step = adamw_step_with_action_grads(pol, opt)  # one compiled function for the loss and gradient tests
     return types.SimpleNamespace(
         cfg=cfg, policy=pol, init=init, params=params, batch=_batch(cfg), opt=opt, step=step,
         loss=jax.jit(pol.loss, static_argnames="train"),
