@@ -5,6 +5,7 @@ run the same two checks on their own fixtures; the checks live here once.
 """
 
 import jax
+import jax.numpy as jnp
 import mujoco
 import numpy as np
 
@@ -21,12 +22,21 @@ def mjdata_from_world(env, state, world):
     return d
 
 
-def aloha_wiggle(base, k):
-    """Control step k of a smooth two-arm motion around the joint targets `base` (14,): both grippers cycle."""
-    action = np.array(base, copy=True)
-    action[[0, 1, 2, 7, 8, 9]] += 0.3 * np.sin(0.1 * k) * np.array([1, 0.5, -0.5, -1, 0.5, -0.5])
-    action[[6, 13]] = 0.5 + 0.5 * np.sin(0.2 * k)
-    return action
+def run_against_c(env, step, state, *, batch, action_at, ctrl_of, steps=50, world=0):
+    """`steps` control steps in MJX (every world) and in MuJoCo C (world `world`) from the same state.
+
+    action_at(k) -> the action of control step k (the same for every world); ctrl_of(action, d) -> the actuator
+    targets C gets for it, from its MjData d before the step. Returns (MJX state, MjData) after the steps.
+    """
+    d = mjdata_from_world(env, state, world)
+    s = state
+    for k in range(steps):
+        action = np.asarray(action_at(k), np.float32)
+        s = step(s, jnp.broadcast_to(jnp.asarray(action), (batch, action.shape[-1])))
+        d.ctrl[:] = np.asarray(ctrl_of(action, d), np.float64)
+        for _ in range(env.n_substeps):
+            mujoco.mj_step(env.mj_model, d)
+    return s, d
 
 
 def assert_matches_c(env, start, end, d, world, *, moving, atol):
@@ -39,6 +49,22 @@ def assert_matches_c(env, start, end, d, world, *, moving, atol):
     err = np.abs(np.asarray(end.data.qpos[world], np.float64) - d.qpos)
     print(f"{env.name}: max |qpos_mjx - qpos_c| over the steps = {err.max():.2e}")
     assert err.max() < atol, err
+
+
+def assert_aloha_matches_c(task, *, batch, atol, world=0):
+    """An ALOHA task fixture (env, step, settled, hold): 50 control steps of both arms moving smoothly around the
+    held pose, both grippers cycling, agree between MJX and MuJoCo C within atol."""
+    env, state, base = task["env"], task["settled"], np.asarray(task["hold"][world])
+
+    def action_at(k):
+        action = base.copy()
+        action[[0, 1, 2, 7, 8, 9]] += 0.3 * np.sin(0.1 * k) * np.array([1, 0.5, -0.5, -1, 0.5, -0.5])
+        action[[6, 13]] = 0.5 + 0.5 * np.sin(0.2 * k)
+        return action
+
+    end, d = run_against_c(env, task["step"], state, batch=batch, action_at=action_at,
+                           ctrl_of=lambda action, _d: env._ctrl(jnp.asarray(action)), world=world)
+    assert_matches_c(env, state, end, d, world, moving=16, atol=atol)
 
 
 def assert_nan_isolated(step, state, action, *, bad, batch, fields):

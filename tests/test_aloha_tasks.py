@@ -7,7 +7,6 @@ import time
 
 import jax
 import jax.numpy as jnp
-import mujoco
 import numpy as np
 import pytest
 
@@ -17,7 +16,7 @@ from envs.tasks.pen_uncap import PenUncap
 from envs.tasks.pick_place import PickPlace
 from envs.tasks.sushi_cut import SushiCut
 from tests.isolated import expert_rollout
-from tests.simcheck import OUTCOME, QPOS, QVEL, aloha_wiggle, assert_matches_c, assert_nan_isolated, mjdata_from_world
+from tests.simcheck import OUTCOME, QPOS, QVEL, assert_aloha_matches_c, assert_nan_isolated
 
 BATCH = 4
 SETTLE_STEPS = 10
@@ -151,17 +150,7 @@ def test_success_rule_is_language_grounded(pp):
 
 
 def test_mjx_step_matches_mujoco_c(task):
-    env, step, state = task["env"], task["step"], task["settled"]
-    world = 0
-    d = mjdata_from_world(env, state, world)
-    s = state
-    for k in range(50):
-        action = aloha_wiggle(task["hold"][world], k)
-        s = step(s, jnp.broadcast_to(jnp.asarray(action, jnp.float32), (BATCH, 14)))
-        d.ctrl[:] = np.asarray(env._ctrl(jnp.asarray(action, jnp.float32)), np.float64)
-        for _ in range(env.n_substeps):
-            mujoco.mj_step(env.mj_model, d)
-    assert_matches_c(env, state, s, d, world, moving=16, atol=MJX_VS_C_ATOL)
+    assert_aloha_matches_c(task, batch=BATCH, atol=MJX_VS_C_ATOL)
 
 
 def test_nan_in_one_world_is_isolated(task):

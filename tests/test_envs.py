@@ -9,8 +9,7 @@ import pytest
 import envs
 from envs import aloha
 from envs.tasks import insertion, transfer_cube
-from tests.simcheck import (OUTCOME, PROPRIO, QPOS, QVEL, aloha_wiggle, assert_matches_c, assert_nan_isolated,
-                            mjdata_from_world)
+from tests.simcheck import OUTCOME, PROPRIO, QPOS, QVEL, assert_aloha_matches_c, assert_nan_isolated
 
 ALOHA_TASKS = ("aloha_transfer_cube", "aloha_insertion")
 BATCH = 8
@@ -101,17 +100,7 @@ def test_objects_rest_on_table(task):
 
 def test_mjx_step_matches_mujoco_c(task):
     """50 control steps of a moving arm from the same state: MJX vs mj_step agree within tolerance."""
-    env, step, state = task["env"], task["step"], task["settled"]
-    world = 0
-    d = mjdata_from_world(env, state, world)
-    s = state
-    for k in range(50):
-        action = aloha_wiggle(task["hold"][world], k)
-        s = step(s, jnp.broadcast_to(jnp.asarray(action, jnp.float32), (BATCH, 14)))
-        d.ctrl[:] = np.asarray(env._ctrl(jnp.asarray(action, jnp.float32)), np.float64)
-        for _ in range(env.n_substeps):
-            mujoco.mj_step(env.mj_model, d)
-    assert_matches_c(env, state, s, d, world, moving=16, atol=MJX_VS_C_ATOL)
+    assert_aloha_matches_c(task, batch=BATCH, atol=MJX_VS_C_ATOL)
 
 
 def test_nan_in_one_world_is_isolated(task):

@@ -10,7 +10,7 @@ import pytest
 import envs
 from envs import experts, experts_franka, franka
 from envs.tasks import franka_toast, franka_wipe
-from tests.simcheck import CTRL, OUTCOME, PROPRIO, QPOS, QVEL, assert_matches_c, assert_nan_isolated, mjdata_from_world
+from tests.simcheck import CTRL, OUTCOME, PROPRIO, QPOS, QVEL, assert_matches_c, assert_nan_isolated, run_against_c
 
 TASK_CLASSES = {"franka_toast": franka_toast.FrankaToast, "franka_wipe": franka_wipe.FrankaWipe}
 BATCH = 8
@@ -155,20 +155,18 @@ def test_kinematics_match_mujoco(task):
 
 def test_mjx_step_matches_mujoco_c(task):
     """50 control steps of a moving arm from the same state: MJX vs mj_step agree within tolerance."""
-    env, step, state = task["env"], task["step"], task["settled"]
-    world = 0
-    d = mjdata_from_world(env, state, world)
-    s = state
-    for k in range(50):
-        action = np.array([0.15 * np.sin(0.1 * k), 0.15 * np.cos(0.1 * k), -0.05, 0.0, 0.0, 0.4 * np.sin(0.15 * k),
-                           0.5 + 0.5 * np.sin(0.2 * k)], np.float32)
-        s = step(s, jnp.broadcast_to(jnp.asarray(action), (BATCH, 7)))
-        ctrl = franka.twist_to_ctrl(env.kinematics, jnp.asarray(d.qpos[:7], jnp.float32),
+    env, state = task["env"], task["settled"]
+
+    def action_at(k):
+        return np.array([0.15 * np.sin(0.1 * k), 0.15 * np.cos(0.1 * k), -0.05, 0.0, 0.0, 0.4 * np.sin(0.15 * k),
+                         0.5 + 0.5 * np.sin(0.2 * k)], np.float32)
+
+    def ctrl_of(action, d):  # the env's own twist controller, fed C's joint state and previous targets
+        return franka.twist_to_ctrl(env.kinematics, jnp.asarray(d.qpos[:7], jnp.float32),
                                     jnp.asarray(d.ctrl, jnp.float32), jnp.asarray(action), env.control_dt)
-        d.ctrl[:] = np.asarray(ctrl, np.float64)
-        for _ in range(env.n_substeps):
-            mujoco.mj_step(env.mj_model, d)
-    assert_matches_c(env, state, s, d, world, moving=7, atol=MJX_VS_C_ATOL)
+
+    end, d = run_against_c(env, task["step"], state, batch=BATCH, action_at=action_at, ctrl_of=ctrl_of)
+    assert_matches_c(env, state, end, d, 0, moving=7, atol=MJX_VS_C_ATOL)
 
 
 def test_nan_in_one_world_is_isolated(task):
