@@ -6,15 +6,36 @@ both pure and jit-able; batch them with `jax.vmap`. The static `mjx.Model` lives
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import io
 import os
+import sys
 from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
-from mujoco import mjx
+
+
+def _import_mjx():
+    """`mujoco.mjx`, without the two lines it prints on import when the optional Warp backend is absent.
+
+    mujoco-mjx 4.x prints "Failed to import warp: ..." and "Failed to import mujoco_warp: ..." from
+    `mujoco/mjx/warp/__init__.py` on every import (we use the JAX backend only). Any other line it prints is
+    passed on to stdout.
+    """
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        from mujoco import mjx as module
+    for line in buf.getvalue().splitlines():
+        if not line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
+            print(line, file=sys.stdout)
+    return module
+
+
+mjx = _import_mjx()
 
 
 @dataclasses.dataclass(frozen=True)

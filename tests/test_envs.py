@@ -1,5 +1,9 @@
 """ALOHA MJX envs: jit/vmap reset and step, reset ranges, agreement with MuJoCo C, NaN isolation."""
 
+import os
+import subprocess
+import sys
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -41,6 +45,15 @@ def test_registry_and_errors():
         envs.make("aloha_nope", cameras=())
     with pytest.raises(ValueError, match="unknown camera"):
         envs.make("aloha_transfer_cube", cameras=("cam_nope",))
+
+
+def test_import_prints_nothing():
+    """mujoco-mjx 4.x prints two "Failed to import warp" lines on import when Warp is absent; envs hides them."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    out = subprocess.run([sys.executable, "-c", "import envs; print('imported')"], cwd=root, capture_output=True,
+                         text=True, timeout=120, env={**os.environ, "JAX_PLATFORMS": "cpu"})
+    assert out.returncode == 0, out.stderr
+    assert out.stdout == "imported\n"
 
 
 def test_static_attributes(task):
