@@ -43,7 +43,7 @@ def parse_args(argv=None):
 def main(argv=None):
     args = parse_args(argv)
     from ditjax import compile_cache, xla_cpu
-    xla_cpu.disable_eigen_threads()  # before any backend starts: the XLA:CPU hang workaround
+    xla_cpu.set_cpu_flags()  # before any backend starts: the XLA:CPU hang workaround and fusion setting
     compile_cache.enable(args.compile_cache)
     import jax
     import numpy as np

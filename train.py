@@ -118,7 +118,7 @@ def _resumed_flat_optimizer(run_dir: Path) -> bool:
 def main(argv=None):
     args = parse_args(argv)
     from ditjax import compile_cache, xla_cpu
-    xla_cpu.disable_eigen_threads()  # before any backend starts: the XLA:CPU hang workaround
+    xla_cpu.set_cpu_flags()  # before any backend starts: the XLA:CPU hang workaround and fusion setting
     compile_cache.enable(args.compile_cache)
     from ditjax.train import TrainConfig, maybe_initialize_distributed
     maybe_initialize_distributed()

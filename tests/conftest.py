@@ -5,10 +5,11 @@ import tempfile
 
 # XLA:CPU of jaxlib 0.10.2 deadlocks now and then (every thread idle, load 0) in batched MJX expert rollouts.
 # Without Eigen's intra-op thread pool it is rarer; the long rollouts also run in watched child processes
-# (tests/isolated.py). Set before jax starts its CPU backend.
-from ditjax.xla_cpu import disable_eigen_threads
+# (tests/isolated.py). Without the CPU fusion emitters the Franka physics is about 100x faster (ditjax/xla_cpu.py).
+# Set before jax starts its CPU backend.
+from ditjax.xla_cpu import set_cpu_flags
 
-disable_eigen_threads()
+set_cpu_flags()
 
 import jax  # noqa: E402
 
