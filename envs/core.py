@@ -10,7 +10,6 @@ import contextlib
 import dataclasses
 import io
 import os
-import sys
 from typing import Any, Callable
 
 import jax
@@ -31,7 +30,7 @@ def _import_mjx():
         from mujoco import mjx as module
     for line in buf.getvalue().splitlines():
         if not line.startswith(("Failed to import warp:", "Failed to import mujoco_warp:")):
-            print(line, file=sys.stdout)
+            print(line)
     return module
 
 
