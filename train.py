@@ -128,10 +128,11 @@ def main(argv=None):
     from ditjax.data.normalize import stats_to_dict
 
     builtin = args.data is None
+    preset = args.preset or ("tiny" if builtin else "dit_release")
+    ditjax.PolicyConfig.preset(preset)  # an unknown preset fails here, before any data is generated
     data_dir = ensure_default_data(DEFAULT_DATA) if builtin else args.data
     if not data_dir.exists():
         raise SystemExit(f"--data {data_dir}: no such folder")
-    preset = args.preset or ("tiny" if builtin else "dit_release")
     out = args.out or Path("runs") / (f"default_{preset}" if builtin else preset)
 
     policy_fields = {f.name for f in dataclasses.fields(ditjax.PolicyConfig)}
@@ -221,4 +222,5 @@ def main(argv=None):
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ditjax.errors import run_main
+    sys.exit(run_main(main))

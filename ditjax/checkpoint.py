@@ -19,11 +19,13 @@ import jax
 import numpy as np
 from safetensors.numpy import load_file, save_file
 
+from ditjax.errors import InputError
+
 FORMAT_VERSION = 1
 ARRAYS, META, LATEST = "arrays.safetensors", "meta.json", "latest"
 
 
-class CheckpointError(RuntimeError):
+class CheckpointError(InputError, RuntimeError):
     """A checkpoint folder is missing, incomplete or does not match what the caller expects."""
 
 

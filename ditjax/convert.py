@@ -25,6 +25,7 @@ import jax
 import numpy as np
 
 from ditjax import torchload
+from ditjax.errors import InputError
 
 __all__ = ["ConversionError", "from_dit_policy", "to_dit_policy", "reference_shapes", "load_reference_state"]
 
@@ -33,7 +34,7 @@ TIME_W_KEY = "noise_net.time_net.w"
 PE_MAX_LEN = 5000   # `_PositionalEncoding(d_model, max_len=5000)` in the reference
 
 
-class ConversionError(ValueError):
+class ConversionError(InputError, ValueError):
     """A state dict does not fit the config: missing / unexpected keys or shape mismatches, all listed."""
 
     def __init__(self, message: str, *, missing=(), unexpected=(), mismatched=()):

@@ -13,9 +13,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from ditjax import checkpoint as ckpt_lib
+from ditjax.errors import InputError
 
 
-class MismatchError(ValueError):
+class MismatchError(InputError, ValueError):
     """A checkpoint's cameras, image size or dimensions do not match the task it is evaluated on."""
 
 

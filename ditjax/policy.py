@@ -24,6 +24,7 @@ import jax
 import jax.numpy as jnp
 
 from ditjax import diffusion, dit, fused_decoder, nn, vision
+from ditjax.errors import ConfigError
 
 KINDS = ("dit", "act", "dp_unet", "dp_transformer")
 COMPUTE_DTYPES = ("float32", "bfloat16")
@@ -68,41 +69,41 @@ class PolicyConfig:
                 if name == "image_size" and isinstance(value, int):
                     value = (value, value)
                 else:
-                    raise ValueError(f"PolicyConfig.{name} must be a sequence, got {value!r}")
+                    raise ConfigError(f"PolicyConfig.{name} must be a sequence, got {value!r}")
             object.__setattr__(self, name, tuple(value))
         if self.kind not in KINDS:
-            raise ValueError(f"PolicyConfig.kind={self.kind!r} is unknown; expected one of {KINDS}")
+            raise ConfigError(f"PolicyConfig.kind={self.kind!r} is unknown; expected one of {KINDS}")
         if self.compute_dtype not in COMPUTE_DTYPES:
-            raise ValueError(f"PolicyConfig.compute_dtype={self.compute_dtype!r}; expected one of {COMPUTE_DTYPES}")
+            raise ConfigError(f"PolicyConfig.compute_dtype={self.compute_dtype!r}; expected one of {COMPUTE_DTYPES}")
         if len(set(self.cameras)) != len(self.cameras):
-            raise ValueError(f"PolicyConfig.cameras has duplicates: {self.cameras}")
+            raise ConfigError(f"PolicyConfig.cameras has duplicates: {self.cameras}")
         for name in ("action_dim", "chunk", "train_timesteps", "sample_steps", "d_model", "heads"):
             if int(getattr(self, name)) < 1:
-                raise ValueError(f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
+                raise ConfigError(f"PolicyConfig.{name} must be >= 1, got {getattr(self, name)}")
         if self.proprio_dim < 0:
-            raise ValueError(f"PolicyConfig.proprio_dim must be >= 0 (0 = no proprioception), got {self.proprio_dim}")
+            raise ConfigError(f"PolicyConfig.proprio_dim must be >= 0 (0 = no proprioception), got {self.proprio_dim}")
         if self.sample_steps > self.train_timesteps:
-            raise ValueError(f"PolicyConfig.sample_steps={self.sample_steps} exceeds train_timesteps="
+            raise ConfigError(f"PolicyConfig.sample_steps={self.sample_steps} exceeds train_timesteps="
                              f"{self.train_timesteps}; DDIM cannot take more steps than the training schedule has")
         if self.goal_dim is not None and self.goal_dim < 1:
-            raise ValueError(f"PolicyConfig.goal_dim must be a positive int or None, got {self.goal_dim}")
+            raise ConfigError(f"PolicyConfig.goal_dim must be a positive int or None, got {self.goal_dim}")
         if self.tokenizer == "resnet26_film" and self.goal_dim is None:
-            raise ValueError("PolicyConfig: tokenizer 'resnet26_film' is FiLM-conditioned on a goal; set goal_dim "
+            raise ConfigError("PolicyConfig: tokenizer 'resnet26_film' is FiLM-conditioned on a goal; set goal_dim "
                              "(e.g. 768 for DistilBERT instruction embeddings) or use tokenizer 'resnet18_gn'")
         for name in ("dropout", "token_dropout", "proprio_dropout"):
             if not 0.0 <= getattr(self, name) < 1.0:
-                raise ValueError(f"PolicyConfig.{name} must be in [0, 1), got {getattr(self, name)}")
+                raise ConfigError(f"PolicyConfig.{name} must be in [0, 1), got {getattr(self, name)}")
 
     @classmethod
     def preset(cls, name: str, **overrides) -> "PolicyConfig":
         """A named preset (see PRESETS) with field overrides, e.g. preset("tiny", cameras=("cam",))."""
         presets = all_presets()
         if name not in presets:
-            raise ValueError(f"unknown policy preset {name!r}; available presets: {sorted(presets)}")
+            raise ConfigError(f"unknown policy preset {name!r}; available presets: {sorted(presets)}")
         fields = {f.name for f in dataclasses.fields(cls)}
         unknown = sorted(set(overrides) - fields)
         if unknown:
-            raise ValueError(f"PolicyConfig.preset({name!r}): unknown field(s) {unknown}; valid fields: "
+            raise ConfigError(f"PolicyConfig.preset({name!r}): unknown field(s) {unknown}; valid fields: "
                              f"{sorted(fields)}")
         return cls(**{**presets[name], **overrides})
 

@@ -23,6 +23,8 @@ from typing import Any
 import ml_dtypes
 import numpy as np
 
+from ditjax.errors import InputError
+
 __all__ = [
     "UnsafeCheckpointError",
     "CheckpointFormatError",
@@ -33,11 +35,11 @@ __all__ = [
 ]
 
 
-class UnsafeCheckpointError(pickle.UnpicklingError):
+class UnsafeCheckpointError(InputError, pickle.UnpicklingError):
     """The checkpoint's pickle asks for a global (class or function) this reader refuses to load."""
 
 
-class CheckpointFormatError(ValueError):
+class CheckpointFormatError(InputError, ValueError):
     """The file is not a checkpoint this reader understands, or is corrupt."""
 
 

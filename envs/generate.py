@@ -102,4 +102,5 @@ def main(argv=None) -> int:
 
 
 if __name__ == "__main__":
-    sys.exit(main())
+    from ditjax.errors import run_main
+    sys.exit(run_main(main))

@@ -11,13 +11,15 @@ import io
 
 import numpy as np
 
+from ditjax.errors import InputError
+
 try:
     import cv2
 except ImportError:  # pragma: no cover - exercised only where OpenCV is missing
     cv2 = None
 
 
-class CodecError(ValueError):
+class CodecError(InputError, ValueError):
     """An image could not be encoded or decoded."""
 
 

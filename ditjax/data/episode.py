@@ -26,6 +26,7 @@ import uuid
 import numpy as np
 
 from ditjax.data import codec as codec_lib
+from ditjax.errors import InputError
 from mcap.reader import make_reader
 from mcap.writer import CompressionType, Writer
 
@@ -68,7 +69,7 @@ _ARRAY_SCHEMA = {
 }
 
 
-class EpisodeError(ValueError):
+class EpisodeError(InputError, ValueError):
     """An episode file or Episode object is malformed; the message names the file and the problem."""
 
 
