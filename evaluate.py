@@ -60,8 +60,6 @@ def main(argv=None):
     task = args.task or runs[0].meta.get("task")
     if task is None:
         raise SystemExit("--task is required: the checkpoint does not record the task it was trained on")
-    if task not in envs.TASKS:
-        raise SystemExit(f"--task {task}: unknown task; registered tasks: {', '.join(envs.TASKS)}")
     probe = envs.make(task, cameras=(), image_size=cfg.image_size)  # no renderer: checks before any build
     for r in runs:
         ev.check_compatible(r.cfg, probe, where=str(r.path))

@@ -16,7 +16,7 @@ class InputError(Exception):
 
 
 class ConfigError(InputError, ValueError):
-    """A PolicyConfig field or preset name that cannot work."""
+    """A config field, preset, task or camera name that cannot work."""
 
 
 def run_main(main, argv=None) -> int:

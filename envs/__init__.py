@@ -4,6 +4,7 @@
     state = env.reset(key); state = env.step(state, action)     # one world; batch with jax.vmap
 """
 
+from ditjax.errors import ConfigError
 from envs.core import Env, EnvState
 from envs.tasks import REGISTRY as _REGISTRY
 
@@ -14,7 +15,7 @@ ALL_CAMERAS = ("cam_high", "cam_low", "cam_left_wrist", "cam_right_wrist")
 def make(name: str, cameras: tuple | None = None, image_size=(128, 128)) -> Env:
     """Builds task `name` (see `envs.TASKS`); cameras=None: all the task's cameras; `cameras=()`: state only."""
     if name not in _REGISTRY:
-        raise ValueError(f"unknown task {name!r}; registered tasks: {TASKS}")
+        raise ConfigError(f"unknown task {name!r}; registered tasks: {TASKS}")
     cameras = tuple(getattr(_REGISTRY[name], "default_cameras", ALL_CAMERAS) if cameras is None else cameras)
     factory = None
     if cameras:

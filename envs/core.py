@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import mujoco
 import numpy as np
 
+from ditjax.errors import ConfigError
+
 
 def _import_mjx():
     """`mujoco.mjx`, without the two lines it prints on import when the optional Warp backend is absent.
@@ -117,7 +119,7 @@ class Env:
         known = self.camera_names
         for cam in self.cameras:
             if cam not in known:
-                raise ValueError(f"unknown camera {cam!r} for {self.name}; available: {known}")
+                raise ConfigError(f"unknown camera {cam!r} for {self.name}; available: {known}")
         self._renderer = None
         if self.cameras:
             if renderer_factory is None:

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import envs
+from ditjax.errors import ConfigError
 from envs import aloha
 from envs.tasks import insertion, transfer_cube
 from tests.simcheck import OUTCOME, PROPRIO, QPOS, QVEL, assert_aloha_matches_c, assert_nan_isolated
@@ -41,9 +42,9 @@ def task(request):
 
 def test_registry_and_errors():
     assert set(ALOHA_TASKS) <= set(envs.TASKS)
-    with pytest.raises(ValueError, match="unknown task"):
+    with pytest.raises(ConfigError, match="unknown task"):   # an InputError and a ValueError
         envs.make("aloha_nope", cameras=())
-    with pytest.raises(ValueError, match="unknown camera"):
+    with pytest.raises(ConfigError, match="unknown camera"):
         envs.make("aloha_transfer_cube", cameras=("cam_nope",))
 
 

@@ -57,7 +57,10 @@ def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path):
 def test_bad_device_count_and_mismatched_task_are_refused(run_dir, tmp_path):
     with pytest.raises(SystemExit, match="--devices 99"):
         evaluate.main(["--checkpoint", str(run_dir), "--episodes", "1", "--devices", "99", "--out", str(tmp_path)])
+    from ditjax.errors import ConfigError
     from ditjax.evaluation import MismatchError
+    with pytest.raises(ConfigError, match="unknown task 'aloha_nope'"):
+        evaluate.main(["--checkpoint", str(run_dir), "--task", "aloha_nope", "--episodes", "1", "--out", str(tmp_path)])
     # a 14-D bimanual checkpoint on the single-arm Franka task: every mismatch is named in one error
     with pytest.raises(MismatchError, match=r"cam_high.*action dimension 14 != the task's 7"):
         evaluate.main(["--checkpoint", str(run_dir), "--task", "franka_toast", "--episodes", "1",
