@@ -86,11 +86,15 @@ def main(argv=None):
     if len(chunks[-1]) < worlds:  # pad the last call to the compiled batch size, drop the extra results
         pad = worlds - len(chunks[-1])
         chunks[-1] = jax.numpy.concatenate([chunks[-1], jax.numpy.resize(keys, (pad,) + keys.shape[1:])])
+    t0 = time.perf_counter()
+    print(f"compiling the rollout of {worlds} worlds x {len(runs)} run(s) on {jax.devices()[0].device_kind} ...")
+    compiled = run_fn.lower(params, stats, chunks[0]).compile()  # timed apart from the episodes
+    compile_s = time.perf_counter() - t0
     results, first_frames = [], None
     t0 = time.perf_counter()
     bar = tqdm(total=args.episodes, desc=f"eval {task} x {len(runs)} run(s)", unit="ep")
     for i, k in enumerate(chunks):
-        out = jax.device_get(run_fn(params, stats, k))
+        out = jax.device_get(compiled(params, stats, k))
         if i == 0 and n_video:
             first_frames = out.pop("frames")
         out.pop("frames", None)
@@ -104,16 +108,26 @@ def main(argv=None):
     steps = args.steps or env.horizon
     report = {"task": task, "episodes": args.episodes, "seed": args.seed, "runs": names,
               "query_every": args.query_every, "ensemble": args.ensemble, "ensemble_m": args.ensemble_m,
-              "steps": steps, "wall_s": wall, "env_steps_per_s": len(runs) * args.episodes * steps / wall,
+              "steps": steps, "compile_s": compile_s, "wall_s": wall,
+              "env_steps_per_s": len(runs) * len(chunks) * worlds * steps / wall,  # padded worlds ran too
               "summary": summary, "progress_mean": res["progress"].mean(axis=1).tolist(),
               "diverged": res["diverged"].sum(axis=1).tolist(), "length_mean": res["length"].mean(axis=1).tolist(),
+              "success_step_median": [float(np.median(s[s >= 0])) if np.any(s >= 0) else None
+                                      for s in res["success_step"]],
+              "per_episode": {k: res[k].tolist() for k in ("success", "success_step", "progress", "length",
+                                                           "diverged")},
               "device": str(jax.devices()[0].device_kind), "devices": len(devices)}
     out_dir = args.out or Path(names[0]) / f"eval_{task}"
     out_dir.mkdir(parents=True, exist_ok=True)
     ev.save_json(out_dir / "report.json", report)
     print(ev.format_table(task, summary))
-    print(f"{report['env_steps_per_s']:.0f} env steps/s (including compilation) on {report['device']}; "
-          f"diverged episodes per run: {report['diverged']}")
+    print(f"{report['env_steps_per_s']:.0f} env steps/s on {report['device']} (compilation {compile_s:.1f} s, "
+          f"not counted); diverged episodes per run: {report['diverged']}")
+    curves = ev.success_by_step(res["success_step"], steps)
+    plot = ev.plot_success_by_step(out_dir / "success_by_step.png", curves, names,
+                                   title=f"{task}: % of episodes succeeded by control step")
+    if plot is not None:
+        print(f"success by step: {plot}")
     if first_frames is not None:
         instruction = env.instructions[0] if len(env.instructions) == 1 else ""
         for s in range(len(runs)):

@@ -107,6 +107,31 @@ def summarize(success_SB: np.ndarray, names: list[str]) -> dict:
     return {"per_seed": per_seed, "mean": float(means.mean()), "sem": sem}
 
 
+def success_by_step(success_step_SB: np.ndarray, steps: int) -> np.ndarray:
+    """f32[S, steps + 1]: the fraction of each run's episodes that had succeeded within t control steps
+    (`rollout`'s success_step: -1 for none). Its last column is the success rate."""
+    s = np.asarray(success_step_SB)
+    t = np.arange(steps + 1)
+    return ((s[:, :, None] >= 0) & (s[:, :, None] <= t)).mean(axis=1).astype(np.float32)
+
+
+def plot_success_by_step(path, curves_ST: np.ndarray, names: list[str], *, title: str = "") -> Path | None:
+    """The success-by-step curves as a PNG (one line per run; OpenCV, written atomically); None without cv2."""
+    try:
+        import cv2  # noqa: F401
+    except ImportError:
+        return None
+    from ditjax.metrics_log import plot_curves
+    t = np.arange(curves_ST.shape[1], dtype=np.float64)
+    labels = [(Path(n).name or n)[:18] for n in names]
+    labels = labels if len(set(labels)) == len(labels) else [f"run {i}" for i in range(len(names))]
+    series = {lab: np.stack([t, 100.0 * c], axis=1) for lab, c in zip(labels, curves_ST)}
+    if len(series) == 1:
+        series = {"": next(iter(series.values()))}
+    plot_curves(series, path, title=title, y_range=(0.0, 100.0))
+    return Path(path)
+
+
 def format_table(task: str, summary: dict) -> str:
     lines = [f"| task | run | success | 95% Wilson | episodes |", "| --- | --- | --- | --- | --- |"]
     for r in summary["per_seed"]:

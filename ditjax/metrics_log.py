@@ -55,8 +55,10 @@ _MARKED_POINTS = 40
 _COLOURS = ((200, 60, 20), (20, 120, 220), (40, 160, 40), (160, 40, 160))  # BGR
 
 
-def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, size=(800, 480)) -> None:
-    """Several [N, 2] (step, value) series on shared axes, with a legend when they are named."""
+def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, size=(800, 480),
+                y_range: tuple[float, float] | None = None) -> None:
+    """Several [N, 2] (step, value) series on shared axes, with a legend when they are named; `y_range`
+    fixes the axis (e.g. 0-100 for a percentage) instead of fitting it to the data."""
     import cv2
 
     w, h = size
@@ -72,7 +74,7 @@ def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, siz
     x0, x1 = float(x_all.min()), float(x_all.max()) if x_all.max() > x_all.min() else float(x_all.min()) + 1
     y0, y1 = float(y_all.min()), float(y_all.max()) if y_all.max() > y_all.min() else float(y_all.min()) + 1
     pad = 0.05 * (y1 - y0)
-    y0, y1 = y0 - pad, y1 + pad
+    y0, y1 = (y0 - pad, y1 + pad) if y_range is None else y_range
 
     def px(xv, yv):
         return (int(left + (xv - x0) / (x1 - x0) * (w - left - right)),

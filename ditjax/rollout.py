@@ -74,6 +74,7 @@ class Carry:
     success_B: jax.Array
     progress_B: jax.Array
     length_B: jax.Array
+    success_step_B: jax.Array  # int32[B]: steps taken when success first held; -1 while it has not
     diverged_B: jax.Array
     key: jax.Array
 
@@ -95,7 +96,8 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
     frames: record the first `frames` worlds, returned as "frames": {"images": {cam: u8[T, F, H, W, 3]},
         "proprio": f32[T, F, P], "action": f32[T, F, A]} (observation before, and action executed at, each step).
     Results: success f32[B] (kept from the step an episode ends), progress f32[B] (max over the episode),
-    length int32[B], diverged bool[B], and "frames" if asked.
+    length int32[B], success_step int32[B] (time to success: the control steps taken when the success an
+    episode ends with first held, 0 at reset, -1 without success), diverged bool[B], and "frames" if asked.
     sample_options: extra keywords for every `policy.sample` call (e.g. {"fused": True}, a speed option).
     """
     if ensemble not in ENSEMBLES:
@@ -148,6 +150,10 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         progress = jnp.where(live, jnp.maximum(carry.progress_B, new_state.metrics["progress"]), carry.progress_B)
         diverged = carry.diverged_B | (live & new_state.info["diverged"])
         length = carry.length_B + live.astype(jnp.int32)
+        # Steps taken when the success the episode holds now first held (-1 without it: a world that
+        # diverges after succeeding loses both).
+        success_step = jnp.where(live & (carry.success_step_B < 0), length, carry.success_step_B)
+        success_step = jnp.where(success > 0, success_step, -1)
         done = carry.done_B | new_state.done
         ens = jax.vmap(lambda e: ensemble_advance(e, ensemble_m / query_every))(carry.ens) if ensemble == "exp" else carry.ens
         out = {}
@@ -163,7 +169,7 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
             out = {"images": images,
                    "proprio": carry.env_state.obs["proprio"][:frames], "action": action[:frames]}
         carry = Carry(env_state, ens, carry.chunk_BHA, carry.since_query + 1, done, success, progress, length,
-                      diverged, carry.key)
+                      success_step, diverged, carry.key)
         return carry, out
 
     carry0 = Carry(
@@ -173,10 +179,11 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         since_query=jnp.zeros((), jnp.int32),
         done_B=jnp.zeros((n,), bool), success_B=state0.success.astype(jnp.float32),
         progress_B=state0.metrics["progress"].astype(jnp.float32), length_B=jnp.zeros((n,), jnp.int32),
+        success_step_B=jnp.where(state0.success > 0, 0, -1).astype(jnp.int32),
         diverged_B=state0.info["diverged"], key=k_pol[0])
     carry, recorded = jax.lax.scan(body, carry0, jnp.arange(steps))
     result = {"success": carry.success_B, "progress": carry.progress_B, "length": carry.length_B,
-              "diverged": carry.diverged_B}
+              "success_step": carry.success_step_B, "diverged": carry.diverged_B}
     if frames:
         result["frames"] = recorded
     return result

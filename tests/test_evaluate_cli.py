@@ -50,6 +50,13 @@ def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path):
     per_seed = report["summary"]["per_seed"]
     assert len(per_seed) == 1 and per_seed[0]["episodes"] == 3 and 0.0 <= per_seed[0]["success"] <= 1.0
     assert report["length_mean"] == [4.0] and report["diverged"] == [0]
+    assert report["compile_s"] > 0 and report["wall_s"] > 0 and report["env_steps_per_s"] > 0
+    per_ep = report["per_episode"]
+    assert {k: np.shape(v) for k, v in per_ep.items()} == {k: (1, 3) for k in per_ep}
+    success, success_step = np.array(per_ep["success"]), np.array(per_ep["success_step"])
+    assert np.array_equal(success > 0, success_step >= 0) and np.all(success_step <= 4)
+    assert abs(np.mean(success) - per_seed[0]["success"]) < 1e-6
+    assert (out / "success_by_step.png").stat().st_size > 1000
     video = out / "run0_episode0.mp4"
     assert video.exists() and video.stat().st_size > 1000
 

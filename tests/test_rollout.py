@@ -44,12 +44,13 @@ def env():
 def expert_run(env):
     keys = jax.random.split(jax.random.PRNGKey(7), N)
     traj, success = experts.run_episodes(env, keys)  # resets from split(key)[0], as rollout does
-    return keys, np.asarray(traj["actions"]), np.asarray(success)
+    return keys, np.asarray(traj["actions"]), np.asarray(success), np.asarray(traj["reward"])
 
 
 def test_replaying_the_expert_reproduces_its_success(env, expert_run, ensemble="none", query_every=8):
-    """Chunked execution of 16-step chunks queried every 8 steps replays the expert's actions exactly."""
-    keys, actions_BTA, success = expert_run
+    """Chunked execution of 16-step chunks queried every 8 steps replays the expert's actions exactly,
+    and the time to success is the step after which the expert's reward first reached the task's 4."""
+    keys, actions_BTA, success, reward_BT = expert_run
     chunk = 16
     pad = np.repeat(actions_BTA[:, -1:], chunk, axis=1)
     policy = replay_policy(chunk, env.action_dim)
@@ -59,6 +60,10 @@ def test_replaying_the_expert_reproduces_its_success(env, expert_run, ensemble="
     assert success.mean() > 0.5  # the comparison is only meaningful if the expert succeeds
     assert np.all(np.asarray(out["length"]) == env.horizon)
     assert not np.any(np.asarray(out["diverged"]))
+    reached = reward_BT >= 4.0
+    expected = np.where(reached.any(axis=1), reached.argmax(axis=1) + 1, -1)
+    np.testing.assert_array_equal(np.asarray(out["success_step"]), expected)
+    assert np.all((expected > 0) == (success > 0))
 
 
 @pytest.fixture(scope="module")
@@ -143,6 +148,19 @@ def test_wilson_interval_and_summary():
     assert s["per_seed"][0]["success"] == 0.75 and abs(s["mean"] - 0.5) < 1e-9
     assert abs(s["sem"] - np.std([0.75, 0.25], ddof=1) / np.sqrt(2)) < 1e-9
     assert "mean over 2 seed(s)" in ev.format_table("t", s)
+
+
+def test_success_by_step_counts_episodes_succeeded_so_far(tmp_path):
+    # run 0: never, at step 3, at reset, at step 5; run 1: two at step 1, two never
+    steps_SB = np.array([[-1, 3, 0, 5], [1, 1, -1, -1]])
+    curves = ev.success_by_step(steps_SB, 5)
+    np.testing.assert_allclose(curves[0], [0.25, 0.25, 0.25, 0.5, 0.5, 0.75])
+    np.testing.assert_allclose(curves[1], [0.0, 0.5, 0.5, 0.5, 0.5, 0.5])
+    assert np.all(np.diff(curves, axis=1) >= 0)  # nothing un-succeeds
+    path = ev.plot_success_by_step(tmp_path / "s.png", curves, ["runs/a", "runs/b"], title="t")
+    import cv2
+    img = cv2.imread(str(path))
+    assert img.shape == (480, 800, 3) and img.std() > 10  # drawn, not blank
 
 
 def test_rendering_only_at_queries_matches_rendering_every_step(tiny):
