@@ -3,7 +3,9 @@
     python evaluate.py --checkpoint runs/a runs/b runs/c --task aloha_transfer_cube --episodes 1000 --seed 0
 
 Prints a success table (per run with a 95% Wilson interval over episodes, and mean +- standard error across
-runs), writes `report.json`, MP4 videos of a few episodes and, with --mcap, the rollouts as MCAP episodes.
+runs), writes `report.json`, `success_by_step.png`, MP4 videos of a few episodes and, with --mcap, the rollouts
+as MCAP episodes. Several tasks (`--task A B`) are evaluated one after another (one program each), with a
+report folder per task and each run's average over the tasks.
 """
 
 from __future__ import annotations
@@ -17,7 +19,8 @@ from pathlib import Path
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--checkpoint", nargs="+", required=True, type=Path, help="run or checkpoint folders (one config)")
-    p.add_argument("--task", default=None, help="task name (default: the task the first run was trained on)")
+    p.add_argument("--task", nargs="+", default=None,
+                   help="task name(s) (default: the task the first run was trained on)")
     p.add_argument("--episodes", type=int, default=100, help="episodes per run")
     p.add_argument("--seed", type=int, default=0, help="environment seed (episodes are shared across runs)")
     p.add_argument("--worlds", type=int, default=None,
@@ -34,7 +37,8 @@ def parse_args(argv=None):
     p.add_argument("--videos", type=int, default=2, help="episodes to save as MP4 (0: none)")
     p.add_argument("--mcap", action="store_true", help="also write the video episodes as MCAP files")
     p.add_argument("--text-encoder", default=None, help="override the runs' instruction encoder")
-    p.add_argument("--out", type=Path, default=None, help="report folder (default: FIRST_RUN/eval_<task>)")
+    p.add_argument("--out", type=Path, default=None,
+                   help="report folder (default: FIRST_RUN/eval_<task>; with several tasks OUT/<task>)")
     p.add_argument("--compile-cache", default=None, metavar="DIR|off",
                    help="persistent XLA compilation cache (default: $DITJAX_COMPILE_CACHE or ~/.cache/ditjax/xla)")
     return p.parse_args(argv)
@@ -46,6 +50,47 @@ def main(argv=None):
     xla_cpu.set_cpu_flags()  # before any backend starts: the XLA:CPU hang workaround and fusion setting
     compile_cache.enable(args.compile_cache)
     import jax
+
+    import envs
+    from ditjax import evaluation as ev
+
+    runs = [ev.load_run(p, use_ema=not args.no_ema) for p in args.checkpoint]
+    ev.check_same_config(runs)
+    tasks = args.task or [runs[0].meta.get("task")]
+    if tasks == [None]:
+        raise SystemExit("--task is required: the checkpoint does not record the task it was trained on")
+    if len(set(tasks)) != len(tasks):
+        raise SystemExit(f"--task {' '.join(tasks)}: a task is named twice")
+    cfg = runs[0].cfg
+    for task in tasks:  # every task and run checked before anything compiles
+        probe = envs.make(task, cameras=(), image_size=cfg.image_size)  # no renderer
+        for r in runs:
+            ev.check_compatible(r.cfg, probe, where=str(r.path))
+    devices = jax.local_devices()
+    if args.devices is not None:
+        if not 1 <= args.devices <= len(devices):
+            raise SystemExit(f"--devices {args.devices}: this process sees {len(devices)} device(s)")
+        devices = devices[:args.devices]
+    names = [str(r.path) for r in runs]
+    summaries = {}
+    for task in tasks:
+        if len(tasks) == 1:
+            out_dir = args.out or Path(names[0]) / f"eval_{task}"
+        else:
+            out_dir = (args.out / task) if args.out else Path(names[0]) / f"eval_{task}"
+        summaries[task] = _evaluate_task(args, runs, task, devices, out_dir)
+    if len(tasks) > 1:
+        print(ev.format_task_average(summaries))
+        if args.out:
+            ev.save_json(args.out / "tasks.json", {"tasks": tasks, "runs": names, "summaries": summaries,
+                                                   "average": ev.task_average(summaries)})
+            print(f"all tasks: {args.out / 'tasks.json'}")
+    return 0
+
+
+def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
+    """One task's episodes for every run (one compiled program); writes its report folder; returns the summary."""
+    import jax
     import numpy as np
     from tqdm import tqdm
 
@@ -54,25 +99,12 @@ def main(argv=None):
     from ditjax.policy import make_policy
     from ditjax.rollout import jit_over_devices, rollout_seeds
 
-    runs = [ev.load_run(p, use_ema=not args.no_ema) for p in args.checkpoint]
-    ev.check_same_config(runs)
     cfg = runs[0].cfg
-    task = args.task or runs[0].meta.get("task")
-    if task is None:
-        raise SystemExit("--task is required: the checkpoint does not record the task it was trained on")
-    probe = envs.make(task, cameras=(), image_size=cfg.image_size)  # no renderer: checks before any build
-    for r in runs:
-        ev.check_compatible(r.cfg, probe, where=str(r.path))
     env = envs.make(task, cameras=cfg.cameras, image_size=cfg.image_size)
     policy = make_policy(cfg)
     goal_table = ev.goal_table_for(cfg, env, args.text_encoder or runs[0].meta.get("text_encoder"))
     params, stats = ev.stack_params(runs), ev.stack_stats(runs)
     names = [str(r.path) for r in runs]
-    devices = jax.local_devices()
-    if args.devices is not None:
-        if not 1 <= args.devices <= len(devices):
-            raise SystemExit(f"--devices {args.devices}: this process sees {len(devices)} device(s)")
-        devices = devices[:args.devices]
     worlds = min(args.worlds or args.episodes, args.episodes)
     worlds = -(-worlds // len(devices)) * len(devices)  # every device gets the same number of worlds
     n_video = min(args.videos, worlds)
@@ -117,7 +149,6 @@ def main(argv=None):
               "per_episode": {k: res[k].tolist() for k in ("success", "success_step", "progress", "length",
                                                            "diverged")},
               "device": str(jax.devices()[0].device_kind), "devices": len(devices)}
-    out_dir = args.out or Path(names[0]) / f"eval_{task}"
     out_dir.mkdir(parents=True, exist_ok=True)
     ev.save_json(out_dir / "report.json", report)
     print(ev.format_table(task, summary))
@@ -141,7 +172,7 @@ def main(argv=None):
                                           first_frames["proprio"][s, :, e], first_frames["action"][s, :, e],
                                           length, float(res["success"][s, e]), instruction)
     print(f"report: {out_dir / 'report.json'}")
-    return 0
+    return summary
 
 
 if __name__ == "__main__":

@@ -107,6 +107,27 @@ def summarize(success_SB: np.ndarray, names: list[str]) -> dict:
     return {"per_seed": per_seed, "mean": float(means.mean()), "sem": sem}
 
 
+def task_average(summaries: dict) -> dict:
+    """Each run's success averaged over tasks ({task: summarize(...)}, the same runs in each), with mean +-
+    standard error across runs of those averages."""
+    tasks = list(summaries)
+    per_run = np.array([[r["success"] for r in summaries[t]["per_seed"]] for t in tasks]).mean(axis=0)
+    names = [r["run"] for r in summaries[tasks[0]]["per_seed"]]
+    sem = float(per_run.std(ddof=1) / math.sqrt(len(per_run))) if len(per_run) > 1 else float("nan")
+    return {"tasks": tasks, "per_seed": [{"run": n, "success": float(v)} for n, v in zip(names, per_run)],
+            "mean": float(per_run.mean()), "sem": sem}
+
+
+def format_task_average(summaries: dict) -> str:
+    avg = task_average(summaries)
+    label = f"average over {len(avg['tasks'])} tasks"
+    lines = [f"| {label} | run | success |", "| --- | --- | --- |"]
+    lines += [f"| | {r['run']} | {100 * r['success']:.1f}% |" for r in avg["per_seed"]]
+    sem_txt = f" +- {100 * avg['sem']:.1f}" if math.isfinite(avg["sem"]) else ""
+    lines.append(f"| | mean over {len(avg['per_seed'])} seed(s) | {100 * avg['mean']:.1f}%{sem_txt} |")
+    return "\n".join(lines)
+
+
 def success_by_step(success_step_SB: np.ndarray, steps: int) -> np.ndarray:
     """f32[S, steps + 1]: the fraction of each run's episodes that had succeeded within t control steps
     (`rollout`'s success_step: -1 for none). Its last column is the success rate."""

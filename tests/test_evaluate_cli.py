@@ -74,6 +74,29 @@ def test_bad_device_count_and_mismatched_task_are_refused(run_dir, tmp_path):
                        "--out", str(tmp_path)])
 
 
+def test_several_tasks_in_one_call(run_dir, tmp_path):
+    """`--task A B`: a report folder per task, each run's average over the tasks; every task is checked
+    before anything runs, and a task named twice is refused."""
+    out = tmp_path / "multi"
+    rc = evaluate.main(["--checkpoint", str(run_dir), "--task", TASK, "aloha_insertion", "--episodes", "2",
+                        "--steps", "2", "--query-every", "2", "--videos", "0", "--devices", "1", "--out", str(out)])
+    assert rc == 0
+    both = json.loads((out / "tasks.json").read_text())
+    assert both["tasks"] == [TASK, "aloha_insertion"]
+    per_task = [json.loads((out / t / "report.json").read_text()) for t in both["tasks"]]
+    assert [r["task"] for r in per_task] == both["tasks"]
+    expected = np.mean([r["summary"]["per_seed"][0]["success"] for r in per_task])
+    assert abs(both["average"]["per_seed"][0]["success"] - expected) < 1e-9
+    from ditjax.evaluation import MismatchError
+    late = tmp_path / "late"
+    with pytest.raises(MismatchError, match="action dimension 14 != the task's 7"):
+        evaluate.main(["--checkpoint", str(run_dir), "--task", TASK, "franka_toast", "--episodes", "1",
+                       "--out", str(late)])
+    assert not late.exists()  # the Franka mismatch was found before the first task ran
+    with pytest.raises(SystemExit, match="named twice"):
+        evaluate.main(["--checkpoint", str(run_dir), "--task", TASK, TASK, "--out", str(late)])
+
+
 def test_periodic_eval_and_its_best_checkpoint(run_dir, tmp_path):
     """train.py's periodic evaluation: the same rollout, repeatable for a step; the best weights it keeps
     (`RUN/best`) are a checkpoint evaluate.py reads."""

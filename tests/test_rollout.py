@@ -148,6 +148,10 @@ def test_wilson_interval_and_summary():
     assert s["per_seed"][0]["success"] == 0.75 and abs(s["mean"] - 0.5) < 1e-9
     assert abs(s["sem"] - np.std([0.75, 0.25], ddof=1) / np.sqrt(2)) < 1e-9
     assert "mean over 2 seed(s)" in ev.format_table("t", s)
+    other = ev.summarize(np.array([[1, 1, 1, 1], [0, 0, 0, 0]], np.float32), ["a", "b"])
+    avg = ev.task_average({"t": s, "u": other})  # each run's mean over tasks, then across runs
+    assert [r["success"] for r in avg["per_seed"]] == [0.875, 0.125] and abs(avg["mean"] - 0.5) < 1e-9
+    assert abs(avg["sem"] - np.std([0.875, 0.125], ddof=1) / np.sqrt(2)) < 1e-9
 
 
 def test_success_by_step_counts_episodes_succeeded_so_far(tmp_path):
