@@ -123,6 +123,25 @@ def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
     compiled = run_fn.lower(params, stats, chunks[0]).compile()  # timed apart from the episodes
     compile_s = time.perf_counter() - t0
     results, first_frames = [], None
+    steps = args.steps or env.horizon
+    out_dir.mkdir(parents=True, exist_ok=True)
+
+    def report_of(done: int, wall: float) -> tuple[dict, dict]:
+        """(results, report) of the first `done` episodes (all of them once every call has returned)."""
+        res = {k: np.concatenate([r[k] for r in results], axis=1)[:, :done] for k in results[0]}
+        return res, {
+            "task": task, "episodes": args.episodes, "episodes_done": done, "complete": done == args.episodes,
+            "seed": args.seed, "runs": names, "query_every": args.query_every, "ensemble": args.ensemble,
+            "ensemble_m": args.ensemble_m, "steps": steps, "compile_s": compile_s, "wall_s": wall,
+            "env_steps_per_s": len(runs) * len(results) * worlds * steps / wall,  # padded worlds ran too
+            "summary": ev.summarize(res["success"], names), "progress_mean": res["progress"].mean(axis=1).tolist(),
+            "diverged": res["diverged"].sum(axis=1).tolist(), "length_mean": res["length"].mean(axis=1).tolist(),
+            "success_step_median": [float(np.median(s[s >= 0])) if np.any(s >= 0) else None
+                                    for s in res["success_step"]],
+            "per_episode": {k: res[k].tolist() for k in ("success", "success_step", "progress", "length",
+                                                         "diverged")},
+            "device": str(jax.devices()[0].device_kind), "devices": len(devices)}
+
     t0 = time.perf_counter()
     bar = tqdm(total=args.episodes, desc=f"eval {task} x {len(runs)} run(s)", unit="ep")
     for i, k in enumerate(chunks):
@@ -131,25 +150,13 @@ def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
             first_frames = out.pop("frames")
         out.pop("frames", None)
         results.append(out)
+        done = min((i + 1) * worlds, args.episodes)
+        if done < args.episodes:  # a crash or kill later keeps the episodes done so far ("complete": false)
+            ev.save_json(out_dir / "report.json", report_of(done, time.perf_counter() - t0)[1])
         bar.update(min(worlds, args.episodes - i * worlds))
     bar.close()
-    wall = time.perf_counter() - t0
-    res = {k: np.concatenate([r[k] for r in results], axis=1)[:, :args.episodes] for k in results[0]}
-
-    summary = ev.summarize(res["success"], names)
-    steps = args.steps or env.horizon
-    report = {"task": task, "episodes": args.episodes, "seed": args.seed, "runs": names,
-              "query_every": args.query_every, "ensemble": args.ensemble, "ensemble_m": args.ensemble_m,
-              "steps": steps, "compile_s": compile_s, "wall_s": wall,
-              "env_steps_per_s": len(runs) * len(chunks) * worlds * steps / wall,  # padded worlds ran too
-              "summary": summary, "progress_mean": res["progress"].mean(axis=1).tolist(),
-              "diverged": res["diverged"].sum(axis=1).tolist(), "length_mean": res["length"].mean(axis=1).tolist(),
-              "success_step_median": [float(np.median(s[s >= 0])) if np.any(s >= 0) else None
-                                      for s in res["success_step"]],
-              "per_episode": {k: res[k].tolist() for k in ("success", "success_step", "progress", "length",
-                                                           "diverged")},
-              "device": str(jax.devices()[0].device_kind), "devices": len(devices)}
-    out_dir.mkdir(parents=True, exist_ok=True)
+    res, report = report_of(args.episodes, time.perf_counter() - t0)
+    summary = report["summary"]
     ev.save_json(out_dir / "report.json", report)
     print(ev.format_table(task, summary))
     print(f"{report['env_steps_per_s']:.0f} env steps/s on {report['device']} (compilation {compile_s:.1f} s, "

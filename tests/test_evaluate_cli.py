@@ -57,8 +57,31 @@ def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path):
     assert np.array_equal(success > 0, success_step >= 0) and np.all(success_step <= 4)
     assert abs(np.mean(success) - per_seed[0]["success"]) < 1e-6
     assert (out / "success_by_step.png").stat().st_size > 1000
+    assert report["complete"] and report["episodes_done"] == 3
     video = out / "run0_episode0.mp4"
     assert video.exists() and video.stat().st_size > 1000
+
+
+def test_a_crash_keeps_the_episodes_already_done(run_dir, tmp_path, monkeypatch):
+    """The second of two compiled calls dies: report.json holds the first call's episodes, marked incomplete."""
+    calls = []
+    real_get = jax.device_get
+
+    def failing_get(x):
+        calls.append(1)
+        if len(calls) == 2:
+            raise RuntimeError("simulated device failure")
+        return real_get(x)
+
+    monkeypatch.setattr(jax, "device_get", failing_get)
+    out = tmp_path / "crash"
+    with pytest.raises(RuntimeError, match="simulated"):
+        evaluate.main(["--checkpoint", str(run_dir), "--episodes", "3", "--worlds", "2", "--steps", "4",
+                       "--query-every", "2", "--videos", "0", "--devices", "1", "--out", str(out)])
+    report = json.loads((out / "report.json").read_text())
+    assert not report["complete"] and report["episodes_done"] == 2 and report["episodes"] == 3
+    assert report["summary"]["per_seed"][0]["episodes"] == 2
+    assert np.shape(report["per_episode"]["success"]) == (1, 2)
 
 
 def test_bad_device_count_and_mismatched_task_are_refused(run_dir, tmp_path):
