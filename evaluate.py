@@ -138,7 +138,9 @@ def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
             "diverged": res["diverged"].sum(axis=1).tolist(), "length_mean": res["length"].mean(axis=1).tolist(),
             "success_step_median": [float(np.median(s[s >= 0])) if np.any(s >= 0) else None
                                     for s in res["success_step"]],
-            "per_episode": {k: res[k].tolist() for k in ("success", "success_step", "progress", "length",
+            "stages": {"names": list(env.stages),
+                       "reached": ev.stage_rates(res["stage"], len(env.stages)).tolist()},
+            "per_episode": {k: res[k].tolist() for k in ("success", "success_step", "stage", "progress", "length",
                                                          "diverged")},
             "device": str(jax.devices()[0].device_kind), "devices": len(devices)}
 
@@ -159,6 +161,7 @@ def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
     summary = report["summary"]
     ev.save_json(out_dir / "report.json", report)
     print(ev.format_table(task, summary))
+    print(ev.format_stages(env.stages, np.array(report["stages"]["reached"]), names))
     print(f"{report['env_steps_per_s']:.0f} env steps/s on {report['device']} (compilation {compile_s:.1f} s, "
           f"not counted); diverged episodes per run: {report['diverged']}")
     curves = ev.success_by_step(res["success_step"], steps)

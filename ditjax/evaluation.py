@@ -128,6 +128,19 @@ def format_task_average(summaries: dict) -> str:
     return "\n".join(lines)
 
 
+def stage_rates(stage_SB: np.ndarray, n_stages: int) -> np.ndarray:
+    """f32[S, n_stages]: the fraction of each run's episodes whose highest reward level reached k, for k = 1..n
+    (`rollout`'s stage; ACT reports its sim tasks' sub-steps this way)."""
+    s = np.asarray(stage_SB)
+    return (s[:, :, None] >= np.arange(1, n_stages + 1)).mean(axis=1).astype(np.float32)
+
+
+def format_stages(names: tuple, rates_SK: np.ndarray, runs: list[str]) -> str:
+    """One line per run: each stage's name and the share of episodes that reached it."""
+    return "\n".join(f"stages reached, {run}: " + " | ".join(f"{n} {100 * r:.1f}%" for n, r in zip(names, rates))
+                     for run, rates in zip(runs, rates_SK))
+
+
 def success_by_step(success_step_SB: np.ndarray, steps: int) -> np.ndarray:
     """f32[S, steps + 1]: the fraction of each run's episodes that had succeeded within t control steps
     (`rollout`'s success_step: -1 for none). Its last column is the success rate."""

@@ -97,7 +97,8 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         "proprio": f32[T, F, P], "action": f32[T, F, A]} (observation before, and action executed at, each step).
     Results: success f32[B] (kept from the step an episode ends), progress f32[B] (max over the episode),
     length int32[B], success_step int32[B] (time to success: the control steps taken when the success an
-    episode ends with first held, 0 at reset, -1 without success), diverged bool[B], and "frames" if asked.
+    episode ends with first held, 0 at reset, -1 without success), stage f32[B] (the highest reward level
+    reached, `env.stages` names them; 0 for a diverged world), diverged bool[B], and "frames" if asked.
     sample_options: extra keywords for every `policy.sample` call (e.g. {"fused": True}, a speed option).
     """
     if ensemble not in ENSEMBLES:
@@ -183,7 +184,8 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         diverged_B=state0.info["diverged"], key=k_pol[0])
     carry, recorded = jax.lax.scan(body, carry0, jnp.arange(steps))
     result = {"success": carry.success_B, "progress": carry.progress_B, "length": carry.length_B,
-              "success_step": carry.success_step_B, "diverged": carry.diverged_B}
+              "success_step": carry.success_step_B, "stage": carry.env_state.metrics["stage"],
+              "diverged": carry.diverged_B}
     if frames:
         result["frames"] = recorded
     return result

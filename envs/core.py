@@ -103,6 +103,7 @@ class Env:
     proprio_dim: int = 0
     horizon: int = 0
     control_dt: float = 0.0
+    stages: tuple = ()  # names of reward levels 1, 2, ... (metrics["stage"] is the highest one reached)
 
     def __init__(self, mj_model: mujoco.MjModel, *, cameras: tuple = (), image_size=(128, 128),
                  renderer_factory: Callable | None = None):

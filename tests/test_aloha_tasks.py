@@ -261,6 +261,8 @@ def test_expert_success(name):
     assert rate >= MIN_SUCCESS, f"{env.name} expert success {rate:.3f} < {MIN_SUCCESS}"
     acts = np.asarray(traj["actions"])
     assert np.all(np.isfinite(acts)) and acts[..., [6, 13]].min() >= 0 and acts[..., [6, 13]].max() <= 1
+    # env.stages names every reward level: a full success reaches the last one
+    np.testing.assert_array_equal(np.asarray(traj["reward"])[success == 1].max(1), len(env.stages))
     if name == "aloha_pick_place":
         # Both arms serve as the acting arm across seeds (the scene side is random), one at a time.
         moved = np.abs(acts[:, :, [0, 7]] - acts[:, :1, [0, 7]]).max(axis=1) > 0.1      # [B, 2] waist moved

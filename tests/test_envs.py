@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 
 import envs
+from envs.tasks import REGISTRY
 from ditjax.errors import ConfigError
 from envs import aloha
 from envs.tasks import insertion, transfer_cube
@@ -46,6 +47,8 @@ def test_registry_and_errors():
         envs.make("aloha_nope", cameras=())
     with pytest.raises(ConfigError, match="unknown camera"):
         envs.make("aloha_transfer_cube", cameras=("cam_nope",))
+    for name, cls in REGISTRY.items():  # every task names its reward levels (evaluate.py reports them)
+        assert len(cls.stages) >= 3 and all(isinstance(n, str) and n for n in cls.stages), name
 
 
 def test_import_prints_nothing():

@@ -58,6 +58,10 @@ def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path):
     assert abs(np.mean(success) - per_seed[0]["success"]) < 1e-6
     assert (out / "success_by_step.png").stat().st_size > 1000
     assert report["complete"] and report["episodes_done"] == 3
+    stages = report["stages"]
+    assert stages["names"] == ["right touches", "lifted", "left touches", "transferred"]
+    reached = np.array(stages["reached"][0])  # share with stage >= k: nested; the last one is success
+    assert reached.shape == (4,) and np.all(np.diff(reached) <= 0) and abs(reached[-1] - per_seed[0]["success"]) < 1e-6
     video = out / "run0_episode0.mp4"
     assert video.exists() and video.stat().st_size > 1000
 

@@ -247,6 +247,7 @@ def test_expert_success_rate(rollout):
           f"{success.mean():.3f} (failed seeds: {np.nonzero(success < 1)[0].tolist()})")
     assert not np.any(traj["diverged"]), "no expert episode may diverge"
     assert rate >= MIN_SUCCESS, f"{env.name} expert success {rate:.3f} < {MIN_SUCCESS}"
+    np.testing.assert_array_equal(np.asarray(traj["reward"])[success == 1].max(1), len(env.stages))
 
 
 @pytest.mark.slow

@@ -63,6 +63,8 @@ def test_replaying_the_expert_reproduces_its_success(env, expert_run, ensemble="
     reached = reward_BT >= 4.0
     expected = np.where(reached.any(axis=1), reached.argmax(axis=1) + 1, -1)
     np.testing.assert_array_equal(np.asarray(out["success_step"]), expected)
+    np.testing.assert_array_equal(np.asarray(out["stage"]), reward_BT.max(axis=1))  # highest level reached
+    assert len(env.stages) == 4 and np.all((np.asarray(out["stage"]) == len(env.stages)) == (success > 0))
     assert np.all((expected > 0) == (success > 0))
 
 
@@ -161,6 +163,9 @@ def test_success_by_step_counts_episodes_succeeded_so_far(tmp_path):
     np.testing.assert_allclose(curves[0], [0.25, 0.25, 0.25, 0.5, 0.5, 0.75])
     np.testing.assert_allclose(curves[1], [0.0, 0.5, 0.5, 0.5, 0.5, 0.5])
     assert np.all(np.diff(curves, axis=1) >= 0)  # nothing un-succeeds
+    rates = ev.stage_rates(np.array([[0, 1, 4, 2], [4, 4, 3, 0]]), 4)
+    np.testing.assert_allclose(rates, [[0.75, 0.5, 0.25, 0.25], [0.75, 0.75, 0.75, 0.5]])
+    assert "lift 50.0%" in ev.format_stages(("touch", "lift", "carry", "place"), rates, ["a", "b"]).splitlines()[0]
     path = ev.plot_success_by_step(tmp_path / "s.png", curves, ["runs/a", "runs/b"], title="t")
     import cv2
     img = cv2.imread(str(path))

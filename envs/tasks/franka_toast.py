@@ -23,6 +23,7 @@ class FrankaToast(franka.FrankaEnv):
     3 bread in the slot and lever down (success 1)."""
 
     name = "franka_toast"
+    stages = ("bread lifted", "in the slot", "lever down")
     xml = "franka_toast.xml"
     horizon = 260           # 13 s at 20 Hz
     instructions = (

@@ -22,6 +22,7 @@ class FrankaWipe(franka.FrankaEnv):
     """Stages: 1 sponge grasped, 2 sponge grasped on the table, 3 all debris in the dustpan (success)."""
 
     name = "franka_wipe"
+    stages = ("sponge grasped", "sponge on the table", "all debris in")
     xml = "franka_wipe.xml"
     horizon = 240           # 12 s at 20 Hz
     instructions = (

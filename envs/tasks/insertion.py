@@ -19,6 +19,7 @@ class Insertion(aloha.AlohaEnv):
     3 peg touches the socket with both off the table, 4 peg touches the pin (= success)."""
 
     name = "aloha_insertion"
+    stages = ("both grasped", "both lifted", "peg at socket", "inserted")
     xml = "aloha_insertion.xml"
     instructions = (
         "insert the red peg into the blue socket",

@@ -17,6 +17,7 @@ class PenUncap(aloha.AlohaEnv):
     3 the left gripper touches the cap of the lifted pen, 4 the cap is off (= success)."""
 
     name = "aloha_pen_uncap"
+    stages = ("barrel touched", "pen lifted", "cap held", "uncapped")
     xml = "aloha_pen_uncap.xml"
     horizon = 350
     instructions = (

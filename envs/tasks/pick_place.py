@@ -46,6 +46,7 @@ class PickPlace(aloha.AlohaEnv):
     The other object anywhere, the named one in the other receptacle: no credit."""
 
     name = "aloha_pick_place"
+    stages = ("object touched", "lifted", "above receptacle", "placed")
     xml = "aloha_pick_place.xml"
     horizon = 300
     instructions = tuple(t.format(obj=o, rec=r) for t, o, r in itertools.product(TEMPLATES, OBJECTS, RECEPTACLES))

@@ -64,6 +64,7 @@ class SushiCut(aloha.AlohaEnv):
     """Reward 0-6 (see the module docstring); success = marks cut / 3."""
 
     name = "aloha_sushi_cut"
+    stages = tuple(f"{k} of {N_CREDITS} credits" for k in range(1, N_CREDITS + 1))  # reward: credits held
     xml = "aloha_sushi_cut.xml"
     horizon = 800
     cpu_max_batch = 10     # expert rollouts on CPU in chunks of 10 worlds (see envs/experts.py)

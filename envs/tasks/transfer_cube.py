@@ -16,6 +16,7 @@ class TransferCube(aloha.AlohaEnv):
     3 left gripper touches it, 4 left gripper touches it and it is off the table (= success)."""
 
     name = "aloha_transfer_cube"
+    stages = ("right touches", "lifted", "left touches", "transferred")
     xml = "aloha_transfer_cube.xml"
     instructions = (
         "transfer the red cube from the right gripper to the left gripper",
