@@ -174,7 +174,10 @@ def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
         for s in range(len(runs)):
             for e in range(n_video):
                 images = {c: first_frames["images"][c][s, :, e] for c in first_frames["images"]}
-                path = ev.write_video(out_dir / f"run{s}_episode{e}.mp4", images, instruction, fps=env.fps)
+                status = ev.episode_status(len(next(iter(images.values()))), int(res["success_step"][s, e]),
+                                           float(res["stage"][s, e]), env.stages)
+                path = ev.write_video(out_dir / f"run{s}_episode{e}.mp4", images, instruction, fps=env.fps,
+                                      status=status)
                 print(f"video: {path}")
                 if args.mcap:
                     length = int(res["length"][s, e])

@@ -179,8 +179,11 @@ def format_table(task: str, summary: dict) -> str:
     return "\n".join(lines)
 
 
-def write_video(path, frames: dict, text: str = "", fps: float = 50.0) -> Path:
-    """Cameras side by side with the instruction printed on them, as MP4 (OpenCV), written atomically."""
+def write_video(path, frames: dict, text: str = "", fps: float = 50.0, *, status: list[str] | None = None) -> Path:
+    """Cameras side by side with the instruction printed on them, as MP4 (OpenCV), written atomically.
+
+    status: one short label per frame printed at the band's right (e.g. the step and "success" once it holds;
+    `episode_status` makes them), green when it contains "success"."""
     import cv2
     cams = list(frames)
     t = frames[cams[0]].shape[0]
@@ -189,17 +192,27 @@ def write_video(path, frames: dict, text: str = "", fps: float = 50.0) -> Path:
     path = Path(path)
     tmp = path.with_name(f".{path.stem}.tmp{path.suffix}")
     writer = None
+    font = cv2.FONT_HERSHEY_SIMPLEX
     for i in range(t):
         tiles = []
         for c in cams:
             img = cv2.resize(np.asarray(frames[c][i]), None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
             img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
-            cv2.putText(img, c, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
+            cv2.putText(img, c, (4, 14), font, 0.4, (255, 255, 255), 1, cv2.LINE_AA)
             tiles.append(img)
         row = np.concatenate(tiles, axis=1)
-        if text:
-            band = np.zeros((22, row.shape[1], 3), np.uint8)
-            cv2.putText(band, text, (4, 15), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+        if text or status:
+            if i == 0:  # the frame size is fixed: a second line for the status if the longest would overlap
+                widest = max((cv2.getTextSize(lab, font, 0.45, 1)[0][0] for lab in status or ()), default=0)
+                two_lines = cv2.getTextSize(text, font, 0.45, 1)[0][0] + widest + 16 > row.shape[1]
+            band = np.zeros((40 if two_lines else 22, row.shape[1], 3), np.uint8)
+            cv2.putText(band, text, (4, 15), font, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+            if status:
+                label = status[i]
+                w = cv2.getTextSize(label, font, 0.45, 1)[0][0]
+                colour = (80, 220, 80) if "success" in label else (200, 200, 200)
+                x, y = (4, 33) if two_lines else (row.shape[1] - w - 4, 15)
+                cv2.putText(band, label, (x, y), font, 0.45, colour, 1, cv2.LINE_AA)
             row = np.concatenate([row, band], axis=0)
         if writer is None:
             writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (row.shape[1], row.shape[0]))
@@ -208,6 +221,18 @@ def write_video(path, frames: dict, text: str = "", fps: float = 50.0) -> Path:
         writer.release()
     os.replace(tmp, path)
     return path
+
+
+def episode_status(n_frames: int, success_step: int, stage: float, stages: tuple) -> list[str]:
+    """Per-frame video labels: the step, "success" from the step it first held (frame i shows the observation
+    after i steps), and on a failed episode's last frame the highest stage it reached."""
+    labels = [f"step {i}" + (" success" if 0 <= success_step <= i else "") for i in range(n_frames)]
+    if n_frames and success_step >= n_frames:  # succeeded on the last step, after the last frame
+        labels[-1] += f" (success at step {success_step})"
+    if success_step < 0 and n_frames:
+        k = int(stage)
+        labels[-1] += f" failed, reached: {stages[k - 1] if 0 < k <= len(stages) else 'nothing'}"
+    return labels
 
 
 def write_rollout_mcap(path, env, task, images, proprio_TP, action_TA, length, success, instruction) -> None:

@@ -163,6 +163,10 @@ def test_success_by_step_counts_episodes_succeeded_so_far(tmp_path):
     np.testing.assert_allclose(curves[0], [0.25, 0.25, 0.25, 0.5, 0.5, 0.75])
     np.testing.assert_allclose(curves[1], [0.0, 0.5, 0.5, 0.5, 0.5, 0.5])
     assert np.all(np.diff(curves, axis=1) >= 0)  # nothing un-succeeds
+    labels = ev.episode_status(4, 2, 4.0, ("touch", "lift", "carry", "place"))
+    assert labels == ["step 0", "step 1", "step 2 success", "step 3 success"]
+    assert ev.episode_status(3, -1, 2.0, ("touch", "lift", "carry"))[-1] == "step 2 failed, reached: lift"
+    assert ev.episode_status(3, 3, 3.0, ("a", "b", "c"))[-1] == "step 2 (success at step 3)"
     rates = ev.stage_rates(np.array([[0, 1, 4, 2], [4, 4, 3, 0]]), 4)
     np.testing.assert_allclose(rates, [[0.75, 0.5, 0.25, 0.25], [0.75, 0.75, 0.75, 0.5]])
     assert "lift 50.0%" in ev.format_stages(("touch", "lift", "carry", "place"), rates, ["a", "b"]).splitlines()[0]
