@@ -81,10 +81,10 @@ def main(argv=None):
         summaries[task] = _evaluate_task(args, runs, task, devices, out_dir)
     if len(tasks) > 1:
         print(ev.format_task_average(summaries))
-        if args.out:
-            ev.save_json(args.out / "tasks.json", {"tasks": tasks, "runs": names, "summaries": summaries,
-                                                   "average": ev.task_average(summaries)})
-            print(f"all tasks: {args.out / 'tasks.json'}")
+        path = args.out / "tasks.json" if args.out else Path(names[0]) / "eval_tasks.json"
+        ev.save_json(path, {"tasks": tasks, "runs": names, "summaries": summaries,
+                            "average": ev.task_average(summaries)})
+        print(f"all tasks: {path}")
     return 0
 
 
