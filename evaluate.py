@@ -140,8 +140,10 @@ def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
                                     for s in res["success_step"]],
             "stages": {"names": list(env.stages),
                        "reached": ev.stage_rates(res["stage"], len(env.stages)).tolist()},
+            "instructions": list(env.instructions),
+            "per_instruction": ev.success_by_instruction(res["success"], res["instruction"], len(env.instructions)),
             "per_episode": {k: res[k].tolist() for k in ("success", "success_step", "stage", "progress", "length",
-                                                         "diverged")},
+                                                         "instruction", "diverged")},
             "device": str(jax.devices()[0].device_kind), "devices": len(devices)}
 
     t0 = time.perf_counter()
@@ -162,6 +164,10 @@ def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
     ev.save_json(out_dir / "report.json", report)
     print(ev.format_table(task, summary))
     print(ev.format_stages(env.stages, np.array(report["stages"]["reached"]), names))
+    if len(env.instructions) > 1:
+        for text, row in zip(env.instructions, report["per_instruction"]):
+            rates = ", ".join("-" if r is None else f"{100 * r:.1f}%" for r in row["success"])
+            print(f"  {rates} over {row['episodes']} episode(s): {text}")
     print(f"{report['env_steps_per_s']:.0f} env steps/s on {report['device']} (compilation {compile_s:.1f} s, "
           f"not counted); diverged episodes per run: {report['diverged']}")
     curves = ev.success_by_step(res["success_step"], steps)
@@ -170,9 +176,9 @@ def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
     if plot is not None:
         print(f"success by step: {plot}")
     if first_frames is not None:
-        instruction = env.instructions[0] if len(env.instructions) == 1 else ""
         for s in range(len(runs)):
             for e in range(n_video):
+                instruction = env.instructions[int(res["instruction"][s, e])]
                 images = {c: first_frames["images"][c][s, :, e] for c in first_frames["images"]}
                 status = ev.episode_status(len(next(iter(images.values()))), int(res["success_step"][s, e]),
                                            float(res["stage"][s, e]), env.stages)

@@ -141,6 +141,17 @@ def format_stages(names: tuple, rates_SK: np.ndarray, runs: list[str]) -> str:
                      for run, rates in zip(runs, rates_SK))
 
 
+def success_by_instruction(success_SB: np.ndarray, instruction_SB: np.ndarray, n: int) -> list[dict]:
+    """Per instruction index: its episode count and each run's success over those episodes (None for none)."""
+    s, ins = np.asarray(success_SB, np.float64), np.asarray(instruction_SB)
+    rows = []
+    for i in range(n):
+        hit = ins[0] == i  # the episodes (and so their instructions) are the same for every run
+        rows.append({"episodes": int(hit.sum()),
+                     "success": [float(r[hit].mean()) if hit.any() else None for r in s]})
+    return rows
+
+
 def success_by_step(success_step_SB: np.ndarray, steps: int) -> np.ndarray:
     """f32[S, steps + 1]: the fraction of each run's episodes that had succeeded within t control steps
     (`rollout`'s success_step: -1 for none). Its last column is the success rate."""

@@ -98,7 +98,8 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
     Results: success f32[B] (kept from the step an episode ends), progress f32[B] (max over the episode),
     length int32[B], success_step int32[B] (time to success: the control steps taken when the success an
     episode ends with first held, 0 at reset, -1 without success), stage f32[B] (the highest reward level
-    reached, `env.stages` names them; 0 for a diverged world), diverged bool[B], and "frames" if asked.
+    reached, `env.stages` names them; 0 for a diverged world), instruction int32[B] (the episode's index into
+    `env.instructions`), diverged bool[B], and "frames" if asked.
     sample_options: extra keywords for every `policy.sample` call (e.g. {"fused": True}, a speed option).
     """
     if ensemble not in ENSEMBLES:
@@ -185,7 +186,7 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
     carry, recorded = jax.lax.scan(body, carry0, jnp.arange(steps))
     result = {"success": carry.success_B, "progress": carry.progress_B, "length": carry.length_B,
               "success_step": carry.success_step_B, "stage": carry.env_state.metrics["stage"],
-              "diverged": carry.diverged_B}
+              "instruction": state0.info["instruction"].astype(jnp.int32), "diverged": carry.diverged_B}
     if frames:
         result["frames"] = recorded
     return result

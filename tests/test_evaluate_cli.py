@@ -58,6 +58,9 @@ def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path):
     assert abs(np.mean(success) - per_seed[0]["success"]) < 1e-6
     assert (out / "success_by_step.png").stat().st_size > 1000
     assert report["complete"] and report["episodes_done"] == 3
+    instr = np.array(per_ep["instruction"])  # each episode's instruction, drawn at reset: a valid index
+    assert instr.shape == (1, 3) and np.all((instr >= 0) & (instr < len(report["instructions"])))
+    assert sum(r["episodes"] for r in report["per_instruction"]) == 3
     stages = report["stages"]
     assert stages["names"] == ["right touches", "lifted", "left touches", "transferred"]
     reached = np.array(stages["reached"][0])  # share with stage >= k: nested; the last one is success

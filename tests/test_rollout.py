@@ -44,13 +44,13 @@ def env():
 def expert_run(env):
     keys = jax.random.split(jax.random.PRNGKey(7), N)
     traj, success = experts.run_episodes(env, keys)  # resets from split(key)[0], as rollout does
-    return keys, np.asarray(traj["actions"]), np.asarray(success), np.asarray(traj["reward"])
+    return keys, np.asarray(traj["actions"]), np.asarray(success), np.asarray(traj["reward"]), traj["instruction"]
 
 
 def test_replaying_the_expert_reproduces_its_success(env, expert_run, ensemble="none", query_every=8):
     """Chunked execution of 16-step chunks queried every 8 steps replays the expert's actions exactly,
     and the time to success is the step after which the expert's reward first reached the task's 4."""
-    keys, actions_BTA, success, reward_BT = expert_run
+    keys, actions_BTA, success, reward_BT, instruction_B = expert_run
     chunk = 16
     pad = np.repeat(actions_BTA[:, -1:], chunk, axis=1)
     policy = replay_policy(chunk, env.action_dim)
@@ -64,6 +64,7 @@ def test_replaying_the_expert_reproduces_its_success(env, expert_run, ensemble="
     expected = np.where(reached.any(axis=1), reached.argmax(axis=1) + 1, -1)
     np.testing.assert_array_equal(np.asarray(out["success_step"]), expected)
     np.testing.assert_array_equal(np.asarray(out["stage"]), reward_BT.max(axis=1))  # highest level reached
+    np.testing.assert_array_equal(np.asarray(out["instruction"]), np.asarray(instruction_B))  # same resets
     assert len(env.stages) == 4 and np.all((np.asarray(out["stage"]) == len(env.stages)) == (success > 0))
     assert np.all((expected > 0) == (success > 0))
 
@@ -167,6 +168,9 @@ def test_success_by_step_counts_episodes_succeeded_so_far(tmp_path):
     assert labels == ["step 0", "step 1", "step 2 success", "step 3 success"]
     assert ev.episode_status(3, -1, 2.0, ("touch", "lift", "carry"))[-1] == "step 2 failed, reached: lift"
     assert ev.episode_status(3, 3, 3.0, ("a", "b", "c"))[-1] == "step 2 (success at step 3)"
+    by_instr = ev.success_by_instruction(np.array([[1, 0, 1, 1], [0, 0, 1, 0]]), np.array([[0, 0, 1, 1]] * 2), 3)
+    assert by_instr == [{"episodes": 2, "success": [0.5, 0.0]}, {"episodes": 2, "success": [1.0, 0.5]},
+                        {"episodes": 0, "success": [None, None]}]
     rates = ev.stage_rates(np.array([[0, 1, 4, 2], [4, 4, 3, 0]]), 4)
     np.testing.assert_allclose(rates, [[0.75, 0.5, 0.25, 0.25], [0.75, 0.75, 0.75, 0.5]])
     assert "lift 50.0%" in ev.format_stages(("touch", "lift", "carry", "place"), rates, ["a", "b"]).splitlines()[0]
