@@ -1,0 +1,58 @@
+"""Paired comparison of two evaluation reports: McNemar's exact test, the paired interval, the checks."""
+
+import json
+
+import numpy as np
+import pytest
+
+from ditjax import compare
+from ditjax.errors import run_main
+
+
+def test_mcnemar_exact_values():
+    # 10 episodes only b solves, 2 only a: 2 * P(Bin(12, 1/2) <= 2) = 2 * (1 + 12 + 66) / 4096
+    assert compare.mcnemar_exact(10, 2) == pytest.approx(158 / 4096)
+    assert compare.mcnemar_exact(2, 10) == compare.mcnemar_exact(10, 2)
+    assert compare.mcnemar_exact(5, 0) == pytest.approx(2 / 32)
+    assert compare.mcnemar_exact(7, 7) == 1.0 and compare.mcnemar_exact(0, 0) == 1.0
+
+
+def test_paired_counts_and_interval():
+    a = np.array([1, 1, 0, 0, 1, 0, 0, 0])
+    b = np.array([1, 0, 1, 1, 1, 1, 0, 1])
+    r = compare.paired(a, b)
+    assert (r["only_a"], r["only_b"]) == (1, 4) and r["a"] == 3 / 8 and r["b"] == 6 / 8
+    d = b - a
+    half = 1.959964 * d.std(ddof=1) / np.sqrt(8)
+    assert r["diff"] == pytest.approx(3 / 8) and r["diff95"] == pytest.approx([3 / 8 - half, 3 / 8 + half])
+    assert r["mcnemar_p"] == pytest.approx(compare.mcnemar_exact(4, 1))
+    partial = compare.paired([0.0, 1 / 3, 1.0], [1 / 3, 1 / 3, 1.0])  # sushi-cut credit: no McNemar
+    assert "mcnemar_p" not in partial and partial["diff"] == pytest.approx(1 / 9)
+    with pytest.raises(compare.ComparisonError, match="equal"):
+        compare.paired([1, 0], [1, 0, 1])
+
+
+def _report(path, success, *, seed=0, complete=True, runs=("runs/x",)):
+    path.mkdir(parents=True, exist_ok=True)
+    rep = {"task": "aloha_insertion", "seed": seed, "episodes": len(success[0]), "runs": list(runs),
+           "complete": complete, "episodes_done": len(success[0]), "per_episode": {"success": success}}
+    (path / "report.json").write_text(json.dumps(rep))
+    return path
+
+
+def test_cli_table_json_and_refusals(tmp_path, capsys):
+    a = _report(tmp_path / "a", [[1, 0, 0, 1, 0, 0]])
+    b = _report(tmp_path / "b", [[1, 1, 1, 1, 0, 1], [0, 0, 0, 1, 0, 0]], runs=("runs/y", "runs/z"))
+    assert compare.main([str(a), str(b / "report.json"), "--json", str(tmp_path / "c.json")]) == 0
+    table = capsys.readouterr().out
+    assert "| runs/x | runs/y | 6 | 33.3% | 83.3% | +50.0" in table and "| runs/x | runs/z |" in table
+    rows = json.loads((tmp_path / "c.json").read_text())["rows"]
+    assert [(r["only_a"], r["only_b"]) for r in rows] == [(0, 3), (1, 0)]
+    other_seed = _report(tmp_path / "s1", [[1, 0, 0, 1, 0, 0]], seed=1)
+    assert run_main(compare.main, [str(a), str(other_seed)]) == 2
+    assert "not the same episodes: seed 0 != 1" in capsys.readouterr().err
+    partial = _report(tmp_path / "p", [[1, 0, 0, 1, 0, 0]], complete=False)
+    with pytest.raises(compare.ComparisonError, match="incomplete"):
+        compare.main([str(a), str(partial)])
+    with pytest.raises(compare.ComparisonError, match="no such report"):
+        compare.main([str(a), str(tmp_path / "missing")])
