@@ -269,7 +269,8 @@ def goal_table_for(cfg, env, text_encoder: str | None):
 
 
 def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_table=None, **rollout_kw):
-    """`(params, step) -> {"success": ..., "progress": ...}` for train.py's periodic evaluation (same rollout)."""
+    """`(params, step) -> {"success", "progress", "reached/<stage>" for each of the task's stages}` for train.py's
+    periodic evaluation (the same rollout as evaluate.py): the shares show which sub-step a policy is learning."""
     import envs
     from ditjax.data.normalize import stats_from_dict
     from ditjax.rollout import rollout
@@ -284,7 +285,9 @@ def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_tab
     def evaluate(params, step):
         keys = jax.random.split(jax.random.PRNGKey(10_000 + step), episodes)
         out = jax.device_get(fn(params, keys))
-        return {"success": float(np.mean(out["success"])), "progress": float(np.mean(out["progress"]))}
+        reached = stage_rates(np.asarray(out["stage"])[None], len(env.stages))[0]
+        return {"success": float(np.mean(out["success"])), "progress": float(np.mean(out["progress"])),
+                **{f"reached/{name}": float(r) for name, r in zip(env.stages, reached)}}
 
     return evaluate
 

@@ -46,13 +46,35 @@ class MetricsLog:
         return out
 
 
+    def plot_series(self, keys: list[str], *, name: str, title: str, log_y: bool = False,
+                    labels: list[str] | None = None, y_range=None) -> Path | None:
+        """Several keys against the step on one PNG beside the log (a legend of `labels`, default the keys);
+        None if no key has 2 points or OpenCV is missing."""
+        rows = self.rows()
+        series = {}
+        for key, label in zip(keys, labels or keys):
+            pts = [(r["step"], r[key]) for r in rows if key in r and math.isfinite(r[key])]
+            if len(pts) >= 2:
+                series[label] = np.array(pts, dtype=np.float64)
+        if not series:
+            return None
+        try:
+            import cv2  # noqa: F401
+        except ImportError:
+            return None
+        out = self.path.with_name(name)
+        plot_curves(series, out, title=title, log_y=log_y, y_range=y_range)
+        return out
+
+
 def plot_curve(xy: np.ndarray, path, *, title: str = "", log_y: bool = False, size=(800, 480)) -> None:
     """A minimal line plot with axes and tick labels (no plotting dependency), written atomically."""
     plot_curves({"": xy}, path, title=title, log_y=log_y, size=size)
 
 
 _MARKED_POINTS = 40
-_COLOURS = ((200, 60, 20), (20, 120, 220), (40, 160, 40), (160, 40, 160))  # BGR
+_COLOURS = ((200, 60, 20), (20, 120, 220), (40, 160, 40), (160, 40, 160), (0, 170, 230), (120, 120, 120),
+            (90, 60, 150), (150, 150, 0))  # BGR
 
 
 def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, size=(800, 480),
@@ -99,8 +121,9 @@ def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, siz
             for p in pts:
                 cv2.circle(img, (int(p[0]), int(p[1])), 4, colour, -1, cv2.LINE_AA)
         if label:
-            cv2.line(img, (w - right - 150, top + 18 + 18 * i), (w - right - 125, top + 18 + 18 * i), colour, 2)
-            cv2.putText(img, label, (w - right - 118, top + 22 + 18 * i), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+            lx = w - right - 40 - max(cv2.getTextSize(c[0], font, 0.45, 1)[0][0] for c in curves)
+            cv2.line(img, (lx, top + 18 + 18 * i), (lx + 25, top + 18 + 18 * i), colour, 2)
+            cv2.putText(img, label, (lx + 32, top + 22 + 18 * i), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, title + (" (log scale)" if log_y else ""), (left, 25), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "step", (w // 2, h - 12), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     path = Path(path)

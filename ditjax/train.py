@@ -438,7 +438,10 @@ def fit(policy, dataset, cfg: TrainConfig, run_dir, *, meta: dict, resume: bool 
             batches.close()
         path = save()
     log.plot()
-    log.plot("eval/success", name=EVAL_CURVE, title="periodic evaluation: success vs step", log_y=False)
+    reached = list(dict.fromkeys(k for r in log.rows() for k in r if k.startswith("eval/reached/")))  # stage order
+    keys = ["eval/success"] + reached
+    log.plot_series(keys, name=EVAL_CURVE, title="periodic evaluation: share of episodes vs step",
+                    labels=["success"] + [k[len("eval/reached/"):] for k in reached], y_range=(0.0, 1.0))
     print(f"checkpoint: {path}")
     return state
 

@@ -135,7 +135,9 @@ def test_periodic_eval_and_its_best_checkpoint(run_dir, tmp_path):
     policy = ditjax.make_policy(loaded.cfg)
     periodic = make_periodic_eval(policy, loaded.meta, task=TASK, episodes=2, steps=4, query_every=2)
     first = periodic(loaded.params, 10)
-    assert set(first) == {"success", "progress"} and 0.0 <= first["success"] <= 1.0
+    stages = {f"reached/{n}" for n in ("right touches", "lifted", "left touches", "transferred")}
+    assert set(first) == {"success", "progress"} | stages and 0.0 <= first["success"] <= 1.0
+    assert first["reached/transferred"] == first["success"]  # the last stage is the success
     assert 0.0 <= first["progress"] <= 1.0 and periodic(loaded.params, 10) == first
     T.save_best(tmp_path / "run", 10, loaded.params, dict(loaded.meta, eval=first))
     best = load_run(tmp_path / "run" / T.BEST)  # what evaluate.py --checkpoint RUN/best loads

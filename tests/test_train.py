@@ -123,7 +123,7 @@ def test_best_evaluation_is_kept_apart_and_survives_resume(policy, dataset, tmp_
 
     def evaluate(params, step):
         seen[step] = jax.device_get(params)
-        return {"success": successes[step], "progress": 0.0}
+        return {"success": successes[step], "progress": 0.0, "reached/grasp": min(1.0, successes[step] + 0.3)}
 
     run = tmp_path / "best_run"
     state = train_lib.fit(policy, dataset, tcfg(steps=4, eval_every=1, save_every=0, keep_checkpoints=1), run,
@@ -139,7 +139,8 @@ def test_best_evaluation_is_kept_apart_and_survives_resume(policy, dataset, tmp_
     curve = run / train_lib.EVAL_CURVE  # the periodic successes plotted against the step
     import cv2
     img = cv2.imread(str(curve))
-    assert img.shape == (480, 800, 3) and (img == (200, 60, 20)).all(axis=-1).sum() > 50  # the series' colour
+    assert img.shape == (480, 800, 3) and (img == (200, 60, 20)).all(axis=-1).sum() > 50  # success's colour
+    assert (img == (20, 120, 220)).all(axis=-1).sum() > 50  # the stage's share, the second series
     # resumed: a tie (step 5) replaces it, a worse result (step 6) does not
     train_lib.fit(policy, dataset, tcfg(steps=6, eval_every=1, save_every=0, keep_checkpoints=1), run,
                   meta={"note": "x"}, progress=False, evaluate=evaluate, resume=True)
