@@ -268,6 +268,9 @@ def goal_table_for(cfg, env, text_encoder: str | None):
     return jnp.asarray(table)
 
 
+PERIODIC_SEED = 10_000  # train.py's periodic evaluations: the episodes of evaluate.py --seed 10000
+
+
 def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_table=None, **rollout_kw):
     """`(params, step) -> {"success", "progress", "reached/<stage>" for each of the task's stages}` for train.py's
     periodic evaluation (the same rollout as evaluate.py): the shares show which sub-step a policy is learning."""
@@ -281,9 +284,13 @@ def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_tab
     if cfg.goal_dim and goal_table is None:
         goal_table = goal_table_for(cfg, env, meta.get("text_encoder"))
     fn = jax.jit(lambda p, k: rollout(policy, p, env, k, stats=stats, goal_table=goal_table, **rollout_kw))
+    # Every evaluation plays the same episodes (common random numbers): the curve's changes from one step to
+    # the next, and the choice of the best checkpoint, are then the policy's, not the draw's. PERIODIC_SEED
+    # keeps them apart from evaluate.py's --seed 0 episodes.
+    keys = jax.random.split(jax.random.PRNGKey(PERIODIC_SEED), episodes)
 
     def evaluate(params, step):
-        keys = jax.random.split(jax.random.PRNGKey(10_000 + step), episodes)
+        del step  # the same episodes at every step
         out = jax.device_get(fn(params, keys))
         reached = stage_rates(np.asarray(out["stage"])[None], len(env.stages))[0]
         return {"success": float(np.mean(out["success"])), "progress": float(np.mean(out["progress"])),

@@ -139,6 +139,7 @@ def test_periodic_eval_and_its_best_checkpoint(run_dir, tmp_path):
     assert set(first) == {"success", "progress"} | stages and 0.0 <= first["success"] <= 1.0
     assert first["reached/transferred"] == first["success"]  # the last stage is the success
     assert 0.0 <= first["progress"] <= 1.0 and periodic(loaded.params, 10) == first
+    assert periodic(loaded.params, 20) == first  # the same episodes at every step: same params, same result
     T.save_best(tmp_path / "run", 10, loaded.params, dict(loaded.meta, eval=first))
     best = load_run(tmp_path / "run" / T.BEST)  # what evaluate.py --checkpoint RUN/best loads
     assert best.cfg == loaded.cfg and best.meta["eval"] == first and best.meta["step"] == 10
