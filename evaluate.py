@@ -41,7 +41,14 @@ def parse_args(argv=None):
                    help="report folder (default: FIRST_RUN/eval_<task>; with several tasks OUT/<task>)")
     p.add_argument("--compile-cache", default=None, metavar="DIR|off",
                    help="persistent XLA compilation cache (default: $DITJAX_COMPILE_CACHE or ~/.cache/ditjax/xla)")
-    return p.parse_args(argv)
+    args = p.parse_args(argv)
+    for flag, value, least in (("--episodes", args.episodes, 1), ("--worlds", args.worlds, 1),
+                               ("--steps", args.steps, 1), ("--query-every", args.query_every, 1),
+                               ("--ddim-steps", args.ddim_steps, 1), ("--videos", args.videos, 0),
+                               ("--devices", args.devices, 1)):
+        if value is not None and value < least:
+            p.error(f"{flag} {value}: must be at least {least}")
+    return args
 
 
 def main(argv=None):

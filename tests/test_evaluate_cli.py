@@ -91,6 +91,14 @@ def test_a_crash_keeps_the_episodes_already_done(run_dir, tmp_path, monkeypatch)
     assert np.shape(report["per_episode"]["success"]) == (1, 2)
 
 
+@pytest.mark.parametrize("flag", ["--episodes 0", "--worlds 0", "--steps 0", "--query-every 0", "--videos -1",
+                                  "--ddim-steps 0"])
+def test_counts_that_cannot_work_are_refused_before_anything_loads(flag, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        evaluate.parse_args(["--checkpoint", "runs/none", *flag.split()])
+    assert exit_info.value.code == 2 and f"{flag}: must be at least" in capsys.readouterr().err
+
+
 def test_bad_device_count_and_mismatched_task_are_refused(run_dir, tmp_path):
     with pytest.raises(SystemExit, match="--devices 99"):
         evaluate.main(["--checkpoint", str(run_dir), "--episodes", "1", "--devices", "99", "--out", str(tmp_path)])
