@@ -75,17 +75,18 @@ def main(argv=None):
             ev.check_compatible(r.cfg, probe, where=str(r.path))
     devices = jax.local_devices()
     if args.devices is not None:
-        if not 1 <= args.devices <= len(devices):
+        if args.devices > len(devices):  # at least 1: parse_args
             raise SystemExit(f"--devices {args.devices}: this process sees {len(devices)} device(s)")
         devices = devices[:args.devices]
     names = [str(r.path) for r in runs]
+    params, stats = ev.stack_params(runs), ev.stack_stats(runs)  # one stack for every task
     summaries = {}
     for task in tasks:
-        if len(tasks) == 1:
-            out_dir = args.out or Path(names[0]) / f"eval_{task}"
+        if args.out is None:
+            out_dir = Path(names[0]) / f"eval_{task}"
         else:
-            out_dir = (args.out / task) if args.out else Path(names[0]) / f"eval_{task}"
-        summaries[task] = _evaluate_task(args, runs, task, devices, out_dir)
+            out_dir = args.out if len(tasks) == 1 else args.out / task
+        summaries[task] = _evaluate_task(args, runs, params, stats, names, task, devices, out_dir)
     if len(tasks) > 1:
         print(ev.format_task_average(summaries))
         path = args.out / "tasks.json" if args.out else Path(names[0]) / "eval_tasks.json"
@@ -95,8 +96,9 @@ def main(argv=None):
     return 0
 
 
-def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
-    """One task's episodes for every run (one compiled program); writes its report folder; returns the summary."""
+def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> dict:
+    """One task's episodes for every run (one compiled program over the stacked `params`, `stats`); writes its
+    report folder; returns the summary."""
     import jax
     import numpy as np
     from tqdm import tqdm
@@ -110,8 +112,6 @@ def _evaluate_task(args, runs, task, devices, out_dir) -> dict:
     env = envs.make(task, cameras=cfg.cameras, image_size=cfg.image_size)
     policy = make_policy(cfg)
     goal_table = ev.goal_table_for(cfg, env, args.text_encoder or runs[0].meta.get("text_encoder"))
-    params, stats = ev.stack_params(runs), ev.stack_stats(runs)
-    names = [str(r.path) for r in runs]
     worlds = min(args.worlds or args.episodes, args.episodes)
     worlds = -(-worlds // len(devices)) * len(devices)  # every device gets the same number of worlds
     n_video = min(args.videos, worlds)

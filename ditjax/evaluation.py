@@ -102,9 +102,19 @@ def summarize(success_SB: np.ndarray, names: list[str]) -> dict:
     for name, s in zip(names, success_SB):
         lo, hi = wilson_interval(float(s.sum()), s.size)
         per_seed.append({"run": name, "success": float(s.mean()), "episodes": int(s.size), "wilson95": [lo, hi]})
-    means = np.array([r["success"] for r in per_seed])
-    sem = float(means.std(ddof=1) / math.sqrt(len(means))) if len(means) > 1 else float("nan")
-    return {"per_seed": per_seed, "mean": float(means.mean()), "sem": sem}
+    mean, sem = _mean_sem([r["success"] for r in per_seed])
+    return {"per_seed": per_seed, "mean": mean, "sem": sem}
+
+
+def _mean_sem(values) -> tuple[float, float]:
+    """Mean and standard error across runs (nan with one run)."""
+    v = np.asarray(values, np.float64)
+    return float(v.mean()), float(v.std(ddof=1) / math.sqrt(v.size)) if v.size > 1 else float("nan")
+
+
+def _mean_row(n_runs: int, mean: float, sem: float) -> str:
+    """The `mean over N seed(s) | X% +- Y` cells of a summary table."""
+    return f"mean over {n_runs} seed(s) | {100 * mean:.1f}%" + (f" +- {100 * sem:.1f}" if math.isfinite(sem) else "")
 
 
 def task_average(summaries: dict) -> dict:
@@ -113,9 +123,9 @@ def task_average(summaries: dict) -> dict:
     tasks = list(summaries)
     per_run = np.array([[r["success"] for r in summaries[t]["per_seed"]] for t in tasks]).mean(axis=0)
     names = [r["run"] for r in summaries[tasks[0]]["per_seed"]]
-    sem = float(per_run.std(ddof=1) / math.sqrt(len(per_run))) if len(per_run) > 1 else float("nan")
+    mean, sem = _mean_sem(per_run)
     return {"tasks": tasks, "per_seed": [{"run": n, "success": float(v)} for n, v in zip(names, per_run)],
-            "mean": float(per_run.mean()), "sem": sem}
+            "mean": mean, "sem": sem}
 
 
 def format_task_average(summaries: dict) -> str:
@@ -123,8 +133,7 @@ def format_task_average(summaries: dict) -> str:
     label = f"average over {len(avg['tasks'])} tasks"
     lines = [f"| {label} | run | success |", "| --- | --- | --- |"]
     lines += [f"| | {r['run']} | {100 * r['success']:.1f}% |" for r in avg["per_seed"]]
-    sem_txt = f" +- {100 * avg['sem']:.1f}" if math.isfinite(avg["sem"]) else ""
-    lines.append(f"| | mean over {len(avg['per_seed'])} seed(s) | {100 * avg['mean']:.1f}%{sem_txt} |")
+    lines.append(f"| | {_mean_row(len(avg['per_seed']), avg['mean'], avg['sem'])} |")
     return "\n".join(lines)
 
 
@@ -183,10 +192,7 @@ def format_table(task: str, summary: dict) -> str:
         lo, hi = r["wilson95"]
         lines.append(f"| {task} | {r['run']} | {100 * r['success']:.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}] "
                      f"| {r['episodes']} |")
-    sem = summary["sem"]
-    sem_txt = f" +- {100 * sem:.1f}" if math.isfinite(sem) else ""
-    lines.append(f"| {task} | mean over {len(summary['per_seed'])} seed(s) | {100 * summary['mean']:.1f}%{sem_txt} "
-                 f"| | |")
+    lines.append(f"| {task} | {_mean_row(len(summary['per_seed']), summary['mean'], summary['sem'])} | | |")
     return "\n".join(lines)
 
 

@@ -33,23 +33,13 @@ class MetricsLog:
     def plot(self, key: str = "loss", *, name: str | None = None, title: str | None = None,
              log_y: bool = True) -> Path | None:
         """`key` against the step as a PNG beside the log (`<key>_curve.png` unless `name`); None if < 2 points."""
-        pts = [(r["step"], r[key]) for r in self.rows() if key in r and math.isfinite(r[key])]
-        if len(pts) < 2:
-            return None
-        out = self.path.with_name(name or f"{key}_curve.png")
-        try:
-            import cv2  # noqa: F401
-        except ImportError:
-            print(f"{out.name} skipped: OpenCV is not installed (the data is in {self.path})")
-            return None
-        plot_curve(np.array(pts, dtype=np.float64), out, title=title or f"{key} vs step", log_y=log_y)
-        return out
-
+        return self.plot_series([key], name=name or f"{key}_curve.png", title=title or f"{key} vs step",
+                                log_y=log_y, labels=[""])
 
     def plot_series(self, keys: list[str], *, name: str, title: str, log_y: bool = False,
                     labels: list[str] | None = None, y_range=None) -> Path | None:
-        """Several keys against the step on one PNG beside the log (a legend of `labels`, default the keys);
-        None if no key has 2 points or OpenCV is missing."""
+        """Several keys against the step on one PNG beside the log (a legend of `labels`, default the keys; no
+        legend for one unnamed series); None if no key has 2 points or OpenCV is missing."""
         rows = self.rows()
         series = {}
         for key, label in zip(keys, labels or keys):
@@ -58,18 +48,14 @@ class MetricsLog:
                 series[label] = np.array(pts, dtype=np.float64)
         if not series:
             return None
+        out = self.path.with_name(name)
         try:
             import cv2  # noqa: F401
         except ImportError:
+            print(f"{out.name} skipped: OpenCV is not installed (the data is in {self.path})")
             return None
-        out = self.path.with_name(name)
         plot_curves(series, out, title=title, log_y=log_y, y_range=y_range)
         return out
-
-
-def plot_curve(xy: np.ndarray, path, *, title: str = "", log_y: bool = False, size=(800, 480)) -> None:
-    """A minimal line plot with axes and tick labels (no plotting dependency), written atomically."""
-    plot_curves({"": xy}, path, title=title, log_y=log_y, size=size)
 
 
 _MARKED_POINTS = 40
@@ -79,8 +65,9 @@ _COLOURS = ((200, 60, 20), (20, 120, 220), (40, 160, 40), (160, 40, 160), (0, 17
 
 def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, size=(800, 480),
                 y_range: tuple[float, float] | None = None) -> None:
-    """Several [N, 2] (step, value) series on shared axes, with a legend when they are named; `y_range`
-    fixes the axis (e.g. 0-100 for a percentage) instead of fitting it to the data."""
+    """A minimal line plot (no plotting dependency), written atomically: several [N, 2] (step, value) series
+    on shared axes, with a legend when they are named; `y_range` fixes the axis (e.g. 0-100 for a percentage)
+    instead of fitting it to the data."""
     import cv2
 
     w, h = size
@@ -113,6 +100,7 @@ def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, siz
         xv = x0 + (x1 - x0) * i / 4
         q = px(xv, y0)
         cv2.putText(img, f"{xv:.0f}", (q[0] - 15, h - bottom + 18), font, 0.4, (0, 0, 0), 1, cv2.LINE_AA)
+    legend_x = w - right - 40 - max(cv2.getTextSize(c[0], font, 0.45, 1)[0][0] for c in curves)
     for i, (label, x, y) in enumerate(curves):
         colour = _COLOURS[i % len(_COLOURS)]
         pts = np.array([px(a, b) for a, b in zip(x, y)], np.int32)
@@ -121,9 +109,8 @@ def plot_curves(series: dict, path, *, title: str = "", log_y: bool = False, siz
             for p in pts:
                 cv2.circle(img, (int(p[0]), int(p[1])), 4, colour, -1, cv2.LINE_AA)
         if label:
-            lx = w - right - 40 - max(cv2.getTextSize(c[0], font, 0.45, 1)[0][0] for c in curves)
-            cv2.line(img, (lx, top + 18 + 18 * i), (lx + 25, top + 18 + 18 * i), colour, 2)
-            cv2.putText(img, label, (lx + 32, top + 22 + 18 * i), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
+            cv2.line(img, (legend_x, top + 18 + 18 * i), (legend_x + 25, top + 18 + 18 * i), colour, 2)
+            cv2.putText(img, label, (legend_x + 32, top + 22 + 18 * i), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, title + (" (log scale)" if log_y else ""), (left, 25), font, 0.55, (0, 0, 0), 1, cv2.LINE_AA)
     cv2.putText(img, "step", (w // 2, h - 12), font, 0.45, (0, 0, 0), 1, cv2.LINE_AA)
     path = Path(path)
