@@ -20,6 +20,7 @@ import json
 import math
 import os
 import pickle
+import pickletools
 import reprlib
 import struct
 import warnings
@@ -262,9 +263,76 @@ class _RestrictedUnpickler(pickle.Unpickler):
         return self.storages[key]
 
 
+# Opcodes that build a tuple from what they pop, and those that pass the top of the stack or a memo entry on.
+_TUPLE_OPS = frozenset({"EMPTY_TUPLE", "TUPLE", "TUPLE1", "TUPLE2", "TUPLE3"})
+_PUT_OPS = frozenset({"PUT", "BINPUT", "LONG_BINPUT"})
+_GET_OPS = frozenset({"GET", "BINGET", "LONG_BINGET"})
+
+
+def _check_tuple_depth(file, path: str):
+    """Refuse a pickle whose tuples nest more than _MAX_DEPTH deep, before the unpickler runs it.
+
+    CPython hashes a tuple by recursing into its items with no recursion limit, so a few megabytes of pickle
+    holding a million nested tuples used as a dict key (or as a storage key) overflow the C stack and kill the
+    process; no allow-list stops that, as no global is involved. This pass walks the opcodes (nothing is built)
+    with a stack of tuple depths. Only tuple-in-tuple nesting counts: a tuple's hash stops at a list or dict
+    (unhashable) and a frozenset hashes its items as it is built. Tuples are immutable, so their depth is known
+    when they are built, and the memo keeps it. A stream the walk cannot follow is left to the unpickler, which
+    fails on it at the same opcode, before running anything after it.
+    """
+    start = file.tell()
+    stack: list[int] = []
+    marks: list[int] = []
+    memo: dict[int, int] = {}
+    try:
+        for op, arg, pos in pickletools.genops(file):
+            name, before = op.name, op.stack_before
+            if pickletools.markobject in before:
+                if not marks:
+                    return
+                cut = marks.pop()
+                below = before.index(pickletools.markobject)
+                cut -= below
+            else:
+                below = len(before)
+                cut = len(stack) - below
+            if cut < 0:
+                return
+            popped = stack[cut:]
+            del stack[cut:]
+            if name in _TUPLE_OPS:
+                depth = 1 + max(popped, default=0)
+                if depth > _MAX_DEPTH:
+                    raise CheckpointFormatError(f"{path}: tuples nested more than {_MAX_DEPTH} levels deep "
+                                                f"(at byte {pos} of the pickle)")
+                stack.append(depth)
+            elif name == "MARK":
+                marks.append(len(stack))
+            elif name in _PUT_OPS:
+                if not stack:
+                    return
+                memo[arg] = stack[-1]
+            elif name == "MEMOIZE":
+                memo[len(memo)] = popped[-1]
+                stack.append(popped[-1])
+            elif name in _GET_OPS:
+                stack.append(memo.get(arg, 0))
+            elif name == "DUP":
+                stack.extend(popped * 2)
+            else:
+                stack.extend(0 for item in op.stack_after if item is not pickletools.markobject)
+    except CheckpointFormatError:
+        raise
+    except (ValueError, EOFError, struct.error):
+        return  # not a stream of pickle opcodes: the unpickler says how
+    finally:
+        file.seek(start)
+
+
 def _unpickle(file, path: str, skip_unknown: bool = False) -> tuple[Any, _RestrictedUnpickler]:
     """The next pickle in `file`, through the restricted unpickler; any way it is malformed becomes a
     CheckpointFormatError naming the file."""
+    _check_tuple_depth(file, path)
     unpickler = _RestrictedUnpickler(file, skip_unknown)
     try:
         return unpickler.load(), unpickler

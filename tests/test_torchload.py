@@ -5,6 +5,7 @@ import json
 import os
 import pickle
 import struct
+import subprocess
 import sys
 import tarfile
 import types
@@ -416,6 +417,49 @@ def test_shared_scalar_tuples_flatten(tmp_path):
     sd = torchload.load_torch_file(path)
     assert set(sd) == {f"param_groups.{g}.{k}" for g in (0, 1) for k in ("lr", "betas.0", "betas.1")}
     assert sd["param_groups.1.betas.1"] == 0.999
+
+
+# CPython hashes a tuple by recursing into it with no limit: a deep enough tuple used as a dict key kills the
+# process (a segfault, not an exception). Each payload nests 1,000,000 tuples in a few megabytes.
+_DEEP = 1_000_000
+_DEEP_KEY_PAYLOADS = {
+    "dict_key": b"\x80\x02}" + b"N" + b"\x85" * _DEEP + b"Ns.",  # {((((None,),),)...): None}
+    # The same depth built one level per memo round trip: put, get, wrap, put again.
+    "through_memo": b"\x80\x02Nq\x00" + b"h\x00\x85q\x00" * _DEEP + b"0}h\x00Ns.",
+    # A storage key: the reader's own lookup would hash it.
+    "storage_key": (b"\x80\x02" + _dict_ops({"w": _tensor_ops().replace(_str("0"), b"N" + b"\x85" * _DEEP, 1)})
+                    + b"."),
+}
+
+
+@pytest.mark.parametrize("layout", ["zip", "legacy"])
+@pytest.mark.parametrize("payload", sorted(_DEEP_KEY_PAYLOADS))
+def test_deep_tuples_are_refused_before_unpickling(tmp_path, layout, payload):
+    path = tmp_path / "deep.pt"
+    if layout == "zip":
+        _zip_with_pickle(path, _DEEP_KEY_PAYLOADS[payload])
+    else:
+        _legacy_file(path, _DEEP_KEY_PAYLOADS[payload])
+    # In a child process, so that a regression fails this test instead of killing the whole suite.
+    code = ("import sys\nfrom ditjax import torchload\n"
+            "try:\n    torchload.load_torch_file(sys.argv[1])\n"
+            "except torchload.CheckpointFormatError as e:\n    print(e)\n")
+    done = subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, f"reader crashed (rc {done.returncode}): {done.stderr[-500:]}"
+    assert done.stdout.startswith(f"{path}: tuples nested more than {torchload._MAX_DEPTH} levels deep")
+
+
+def test_tuples_at_the_depth_limit_still_load(tmp_path):
+    key = None
+    for _ in range(torchload._MAX_DEPTH):
+        key = (key,)
+    path = tmp_path / "deep_ok.pt"
+    _zip_with_pickle(path, pickle.dumps({"w": {key: 1}}, protocol=2))
+    assert torchload.load_torch_file(path, flatten=False) == {"w": {key: 1}}
+    key = (key,)
+    _zip_with_pickle(path, pickle.dumps({"w": {key: 1}}, protocol=4))
+    with pytest.raises(CheckpointFormatError, match="tuples nested more than"):
+        torchload.load_torch_file(path)
 
 
 # ------------------------------------------------------------------ zip bombs and truncated files
