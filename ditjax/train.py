@@ -46,8 +46,11 @@ class TrainConfig:
     b2: float = 0.999
     eps: float = 1e-8
     weight_decay: float = 1e-6
+    decay_only_weights: bool = False  # decay only dense/conv kernels ("w" leaves), not biases, norms, positions
+    encoder_weight_decay: float = -1.0  # >= 0: the observation encoder's rate (OBS_ENCODER_KEYS), all its leaves
     grad_clip: float = 1.0          # global-norm clip; 0 disables
-    ema: float = 0.0                # EMA decay of params; 0 disables
+    ema: float = 0.0                # EMA decay of params (the cap, with ema_power); 0 disables
+    ema_power: float = 0.0          # > 0: decay warms up as 1 - n^-ema_power after n updates (DP's EMAModel)
     augment: bool = True            # random shift/crop on device ("medium" transform)
     seed: int = 0
     save_every: int = 1000
@@ -62,6 +65,10 @@ class TrainConfig:
     def __post_init__(self):
         if self.lr_schedule not in LR_SCHEDULES:
             raise ConfigError(f"TrainConfig.lr_schedule={self.lr_schedule!r}; expected one of {LR_SCHEDULES}")
+        if not 0.0 <= self.ema < 1.0:
+            raise ConfigError(f"TrainConfig.ema={self.ema}; expected a decay in [0, 1) (0 disables the EMA)")
+        if self.ema_power < 0:
+            raise ConfigError(f"TrainConfig.ema_power={self.ema_power}; expected >= 0 (0: a fixed decay)")
 
 
 @jax.tree_util.register_dataclass
@@ -85,16 +92,46 @@ LR_SCHEDULES = ("cosine", "constant")
 #   act: ACT's imitate_episodes.py: AdamW lr 1e-5 (backbone too), weight decay 1e-4, batch 8, a constant rate,
 #       no gradient clipping, no augmentation.
 #   dp_unet / dp_transformer: Diffusion Policy's image configs: lr 1e-4 with cosine decay after 500 / 1000
-#       warm-up steps, AdamW betas (0.95, 0.999) / (0.9, 0.95), weight decay 1e-6 / 1e-3 (DP spares biases,
-#       norms and positions from the 1e-3; here it applies to every parameter), batch 64, EMA. DP's EMA decay
-#       grows as 1 - (1 + step)^-0.75 up to 0.9999; a fixed 0.999 stands in for it.
+#       warm-up steps, AdamW betas (0.95, 0.999) / (0.9, 0.95), batch 64. Weight decay: the U-Net policy decays
+#       every parameter at 1e-6; the transformer's optimiser groups decay only its linear and attention weights
+#       at 1e-3 (not biases, LayerNorms or position embeddings) and the whole observation encoder at 1e-6. EMA:
+#       DP's EMAModel (power 0.75, at most 0.9999), whose decay is 0 for the first two updates and then
+#       1 - n^-0.75 after n updates (0.999 at 10,000).
 TRAIN_PRESETS: dict[str, dict] = {
     "act": dict(lr=1e-5, weight_decay=1e-4, batch_size=8, warmup_steps=0, lr_schedule="constant", grad_clip=0.0,
                 augment=False),
-    "dp_unet": dict(lr=1e-4, b1=0.95, b2=0.999, weight_decay=1e-6, warmup_steps=500, batch_size=64, ema=0.999),
-    "dp_transformer": dict(lr=1e-4, b1=0.9, b2=0.95, weight_decay=1e-3, warmup_steps=1000, batch_size=64,
-                           ema=0.999),
+    "dp_unet": dict(lr=1e-4, b1=0.95, b2=0.999, weight_decay=1e-6, warmup_steps=500, batch_size=64, ema=0.9999,
+                    ema_power=0.75),
+    "dp_transformer": dict(lr=1e-4, b1=0.9, b2=0.95, weight_decay=1e-3, decay_only_weights=True,
+                           encoder_weight_decay=1e-6, warmup_steps=1000, batch_size=64, ema=0.9999, ema_power=0.75),
 }
+
+# The observation encoder's subtrees, at the top of a policy's params (per-camera ResNets; DP's keypoint heads).
+OBS_ENCODER_KEYS = ("tokenizers", "keypoints")
+
+
+def weight_decay_tree(cfg: TrainConfig, params):
+    """Each leaf's decoupled weight-decay rate (a Python float), by its path: `encoder_weight_decay` (when set)
+    for every leaf of the observation encoder, else `weight_decay`, or 0 where `decay_only_weights` spares a
+    leaf that is not a dense or conv kernel (params name those "w"; biases, norms and position tables not)."""
+    def rate(path, _):
+        top = getattr(path[0], "key", None) if path else None
+        if cfg.encoder_weight_decay >= 0 and top in OBS_ENCODER_KEYS:
+            return cfg.encoder_weight_decay
+        if cfg.decay_only_weights and getattr(path[-1], "key", None) != "w":
+            return 0.0
+        return cfg.weight_decay
+    return jax.tree_util.tree_map_with_path(rate, params)
+
+
+def ema_decay(cfg: TrainConfig, step):
+    """The EMA decay for the update after `step` updates: `cfg.ema`, or with `ema_power` DP's warm-up
+    min(ema, 1 - step^-power), which is 0 (the EMA copies the params) for the first two updates."""
+    if cfg.ema_power <= 0:
+        return jnp.float32(cfg.ema)
+    n = jnp.asarray(step, jnp.float32)
+    warm = 1.0 - jnp.maximum(n, 1.0) ** -cfg.ema_power
+    return jnp.where(n <= 1, 0.0, jnp.minimum(warm, cfg.ema)).astype(jnp.float32)
 
 
 def learning_rate_schedule(cfg: TrainConfig) -> optax.Schedule:
@@ -110,11 +147,20 @@ def learning_rate_schedule(cfg: TrainConfig) -> optax.Schedule:
 
 
 def make_optimizer(cfg: TrainConfig) -> optax.GradientTransformation:
-    """AdamW with linear warm-up then cosine decay to 0, after global-norm clipping (the per-leaf form)."""
+    """AdamW with linear warm-up then cosine decay to 0, after global-norm clipping (the per-leaf form); each
+    leaf decays at its `weight_decay_tree` rate."""
     chain = [optax.clip_by_global_norm(cfg.grad_clip)] if cfg.grad_clip > 0 else []
-    chain.append(optax.adamw(learning_rate_schedule(cfg), b1=cfg.b1, b2=cfg.b2, eps=cfg.eps,
-                             weight_decay=cfg.weight_decay))
+    # optax.adamw's own composition (and state layout), with each leaf's rate from weight_decay_tree.
+    chain.append(optax.chain(optax.scale_by_adam(b1=cfg.b1, b2=cfg.b2, eps=cfg.eps), _decayed_weights(cfg),
+                             optax.scale_by_learning_rate(learning_rate_schedule(cfg))))
     return optax.chain(*chain)
+
+
+def _decayed_weights(cfg: TrainConfig) -> optax.GradientTransformation:
+    def update(updates, state, params):
+        rates = weight_decay_tree(cfg, params)
+        return jax.tree_util.tree_map(lambda u, p, r: u + r * p if r else u, updates, params, rates), state
+    return optax.GradientTransformation(lambda params: optax.EmptyState(), update)
 
 
 # ---------------------------------------------------------------------------------- flat optimiser state
@@ -163,8 +209,8 @@ def flat_adamw_update(cfg: TrainConfig, grads, opt_state: dict, params):
     t = (count + 1).astype(jnp.float32)
     direction = (mu / (1 - cfg.b1 ** t)) / (jnp.sqrt(nu / (1 - cfg.b2 ** t)) + cfg.eps)
     lr = learning_rate_schedule(cfg)(count)
-    params = jax.tree_util.tree_map(lambda p, d: p - lr * (d + cfg.weight_decay * p), params,
-                                    unravel_like(params, direction))
+    params = jax.tree_util.tree_map(lambda p, d, r: p - lr * (d + r * p if r else d), params,
+                                    unravel_like(params, direction), weight_decay_tree(cfg, params))
     return params, {"count": optax.safe_increment(count), "mu": mu, "nu": nu}, norm
 
 
@@ -209,7 +255,8 @@ def make_train_step(policy, cfg: TrainConfig, key) -> Callable:
         finite = jnp.isfinite(loss) & jnp.isfinite(grad_norm)
         ema = state.ema
         if ema is not None:
-            ema = jax.tree_util.tree_map(lambda e, p: cfg.ema * e + (1 - cfg.ema) * p, ema, params)
+            decay = ema_decay(cfg, state.step)
+            ema = jax.tree_util.tree_map(lambda e, p: decay * e + (1 - decay) * p, ema, params)
         new = TrainState(step=state.step + 1, params=params, opt_state=opt_state, ema=ema)
         new = jax.tree_util.tree_map(lambda n, o: jnp.where(finite, n, o), new, state)
         metrics = dict(metrics, loss=loss, grad_norm=grad_norm, finite=finite)

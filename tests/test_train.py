@@ -7,6 +7,7 @@ import signal
 import subprocess
 import sys
 import textwrap
+import types
 from pathlib import Path
 
 import jax
@@ -348,6 +349,69 @@ def _toy_params(seed=0):
             "w": jax.random.normal(k[1], (4, 5))}, "scale": jax.random.normal(k[2], ())}
 
 
+def test_uniform_weight_decay_is_optax_adamw():
+    """With one rate for every leaf, the per-leaf chain is optax.adamw itself: same state layout, same numbers."""
+    cfg = train_lib.TrainConfig(steps=8, warmup_steps=3, lr=1e-2, weight_decay=0.1, grad_clip=0.0)
+    ours, ref = train_lib.make_optimizer(cfg), optax.adamw(train_lib.learning_rate_schedule(cfg), b1=cfg.b1,
+                                                            b2=cfg.b2, eps=cfg.eps, weight_decay=cfg.weight_decay)
+    params = _toy_params()
+    s_ours, s_ref = ours.init(params), ref.init(params)
+    assert len(jax.tree_util.tree_leaves(s_ours)) == len(jax.tree_util.tree_leaves(s_ref))
+    for i in range(3):
+        grads = _toy_params(seed=20 + i)
+        u_ours, s_ours = ours.update(grads, s_ours, params)
+        u_ref, s_ref = ref.update(grads, s_ref, params)
+        assert leaves_equal(u_ours, u_ref)
+        params = optax.apply_updates(params, u_ours)
+
+
+def test_weight_decay_groups_and_the_ema_warm_up():
+    """DP's transformer recipe: the observation encoder decays at its own rate, elsewhere only kernels decay;
+    DP's EMA copies the params for two updates, then warms up to its cap."""
+    cfg = train_lib.TrainConfig(**train_lib.TRAIN_PRESETS["dp_transformer"])
+    params = jax.eval_shape(ditjax.make_policy(ditjax.PolicyConfig.preset(
+        "tiny_dp_transformer", cameras=("camera",))).init, jax.random.PRNGKey(0))
+    rates = {jax.tree_util.keystr(path): r for path, r in
+             jax.tree_util.tree_flatten_with_path(train_lib.weight_decay_tree(cfg, params))[0]}
+    encoder = {k: r for k, r in rates.items() if k.startswith(("['tokenizers']", "['keypoints']"))}
+    assert encoder and set(encoder.values()) == {1e-6}
+    assert rates["['tokenizers']['camera']['stem'][0]['gn']['scale']"] == 1e-6   # the whole encoder group
+    rest = {k: r for k, r in rates.items() if k not in encoder}
+    kernels = {k for k in rest if k.endswith("['w']")}
+    assert {rest[k] for k in kernels} == {1e-3} and {"['head']['w']", "['input_emb']['w']"} <= kernels
+    spared = {"['pos_emb']", "['cond_pos_emb']", "['ln_f']['scale']", "['decoder'][0]['norm1']['bias']",
+              "['decoder'][0]['self_attn']['q']['b']"}
+    assert spared <= set(rest) and {rest[k] for k in set(rest) - kernels} == {0.0}
+    plain = train_lib.weight_decay_tree(train_lib.TrainConfig(weight_decay=0.01), params)
+    assert set(jax.tree_util.tree_leaves(plain)) == {0.01}
+
+    decays = [float(train_lib.ema_decay(cfg, n)) for n in (0, 1, 2, 10_000, 10**7)]
+    assert decays == pytest.approx([0.0, 0.0, 1 - 2 ** -0.75, 0.999, 0.9999], rel=1e-6)
+    assert float(train_lib.ema_decay(train_lib.TrainConfig(ema=0.99), 0)) == pytest.approx(0.99)
+    with pytest.raises(ditjax.errors.ConfigError, match="ema=1.0"):
+        train_lib.TrainConfig(ema=1.0)
+    with pytest.raises(ditjax.errors.ConfigError, match="ema_power=-1"):
+        train_lib.TrainConfig(ema=0.9, ema_power=-1)
+
+    # Through the train step, on a quadratic loss: EMA == params after updates 1 and 2, then the warmed decay.
+    fake = types.SimpleNamespace(loss=lambda p, batch, key, train: (
+        sum(jnp.sum(x ** 2) for x in jax.tree_util.tree_leaves(p)), {}))
+    step_cfg = train_lib.TrainConfig(steps=10, warmup_steps=0, lr=0.1, ema=0.9999, ema_power=0.75, augment=False)
+    step = jax.jit(train_lib.make_train_step(fake, step_cfg, jax.random.PRNGKey(0)))
+    p0 = _toy_params()
+    state = train_lib.TrainState(step=jnp.zeros((), jnp.int32), params=p0, opt_state=train_lib.flat_adamw_init(p0),
+                                 ema=p0)
+    for _ in range(2):
+        state, _ = step(state, {})
+        assert leaves_equal(state.ema, state.params)
+    before = state.ema
+    state, _ = step(state, {})
+    d = 1 - 2 ** -0.75
+    for e, b, p in zip(*(jax.tree_util.tree_leaves(t) for t in (state.ema, before, state.params))):
+        np.testing.assert_allclose(np.asarray(e), d * np.asarray(b) + (1 - d) * np.asarray(p), rtol=1e-5, atol=1e-7)
+    assert not leaves_equal(state.ema, state.params)
+
+
 def test_ravel_and_unravel_are_inverse():
     params = _toy_params()
     flat = train_lib.ravel(params)
@@ -357,11 +421,13 @@ def test_ravel_and_unravel_are_inverse():
         train_lib.unravel_like(params, jnp.zeros(3))
 
 
-@pytest.mark.parametrize("grad_scale", [0.01, 50.0])  # global norm below / above the clip of 1.0
-def test_flat_adamw_matches_the_optax_chain(grad_scale):
+# Global norm below / above the clip of 1.0; and per-leaf decay rates (only kernels decay, a higher encoder rate).
+@pytest.mark.parametrize("grad_scale,groups", [(0.01, {}), (50.0, {}),
+                                               (0.01, dict(decay_only_weights=True, encoder_weight_decay=0.3))])
+def test_flat_adamw_matches_the_optax_chain(grad_scale, groups):
     """Clip, Adam, decoupled weight decay and the warm-up + cosine schedule on flat moments give optax's
     per-leaf numbers, through warm-up and decay."""
-    cfg = train_lib.TrainConfig(steps=8, warmup_steps=3, lr=1e-2, weight_decay=0.1, grad_clip=1.0)
+    cfg = train_lib.TrainConfig(steps=8, warmup_steps=3, lr=1e-2, weight_decay=0.1, grad_clip=1.0, **groups)
     opt = train_lib.make_optimizer(cfg)
     ref_p = flat_p = _toy_params()
     ref_s, flat_s = opt.init(ref_p), train_lib.flat_adamw_init(flat_p)
@@ -501,7 +567,9 @@ def test_constant_schedule_and_the_baselines_recommended_training():
     assert (act.lr, act.batch_size, act.weight_decay, act.grad_clip, act.augment, act.lr_schedule) == \
         (1e-5, 8, 1e-4, 0.0, False, "constant")
     dp = train_lib.TrainConfig(**train_cli.base_train_settings("dp_transformer", {}, False, fields))
-    assert (dp.lr, dp.b1, dp.b2, dp.weight_decay, dp.warmup_steps, dp.ema) == (1e-4, 0.9, 0.95, 1e-3, 1000, 0.999)
+    assert (dp.lr, dp.b1, dp.b2, dp.weight_decay, dp.warmup_steps, dp.ema, dp.ema_power) == \
+        (1e-4, 0.9, 0.95, 1e-3, 1000, 0.9999, 0.75)
+    assert (dp.decay_only_weights, dp.encoder_weight_decay) == (True, 1e-6)
     assert train_cli.base_train_settings("dit_release", {}, False, fields) == {}        # TrainConfig's defaults
     assert train_cli.base_train_settings("act", {"lr": 2e-5, "junk": 1}, False, fields) == {"lr": 2e-5}  # a resume
     early = {name: ditjax.PolicyConfig.preset(name, cameras=("camera",)) for name in ("act", "dp_unet")}
