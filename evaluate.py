@@ -62,7 +62,7 @@ def main(argv=None):
     from ditjax import evaluation as ev
 
     runs = [ev.load_run(p, use_ema=not args.no_ema) for p in args.checkpoint]
-    ev.check_same_config(runs)
+    ev.check_same_config(runs, args.text_encoder)
     tasks = args.task or [runs[0].meta.get("task")]
     if tasks == [None]:
         raise SystemExit("--task is required: the checkpoint does not record the task it was trained on")
@@ -114,10 +114,16 @@ def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> 
     goal_table = ev.goal_table_for(cfg, env, args.text_encoder or runs[0].meta.get("text_encoder"))
     worlds = min(args.worlds or args.episodes, args.episodes)
     worlds = -(-worlds // len(devices)) * len(devices)  # every device gets the same number of worlds
-    n_video = min(args.videos, args.episodes)  # worlds may exceed the episodes (rounded up to the devices)
+    # Videos come from the first compiled call; worlds may exceed the episodes (rounded up to the devices).
+    n_video = min(args.videos, args.episodes, worlds)
+    if n_video < args.videos:
+        print(f"videos: {n_video} (the first compiled call's episodes; raise --worlds or --episodes for more)")
+    steps = min(args.steps or env.horizon, env.horizon)
+    if args.steps and args.steps > env.horizon:  # every episode has ended by then: later steps change nothing
+        print(f"--steps {args.steps}: {task} ends after {env.horizon} steps; running {env.horizon}")
 
     run_fn = jit_over_devices(lambda p, s, k: rollout_seeds(
-        policy, p, env, k, stats_stack=s, steps=args.steps, query_every=args.query_every, ensemble=args.ensemble,
+        policy, p, env, k, stats_stack=s, steps=steps, query_every=args.query_every, ensemble=args.ensemble,
         ensemble_m=args.ensemble_m, goal_table=goal_table, frames=n_video, sample_steps=args.ddim_steps),
         n_args=3, devices=devices)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
@@ -133,7 +139,6 @@ def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> 
     compiled = run_fn.lower(params, stats, chunks[0]).compile()  # timed apart from the episodes
     compile_s = time.perf_counter() - t0
     results, first_frames = [], None
-    steps = args.steps or env.horizon
 
     def report_of(done: int, wall: float) -> tuple[dict, dict]:
         """(results, report) of the first `done` episodes (all of them once every call has returned)."""

@@ -83,7 +83,9 @@ def load_report(path) -> dict:
 
 def compare_reports(ra: dict, rb: dict) -> list[dict]:
     """Every run of report a against every run of report b, on their shared episodes."""
-    diffs = [f"{k} {ra.get(k)!r} != {rb.get(k)!r}" for k in ("task", "seed", "episodes") if ra.get(k) != rb.get(k)]
+    # A different horizon (--steps) would read as a difference between the policies.
+    diffs = [f"{k} {ra.get(k)!r} != {rb.get(k)!r}" for k in ("task", "seed", "episodes", "steps")
+             if ra.get(k) != rb.get(k)]
     ins_a, ins_b = ra["per_episode"].get("instruction"), rb["per_episode"].get("instruction")
     if not diffs and ins_a is not None and ins_b is not None and ins_a[0] != ins_b[0]:
         diffs.append("the episodes' instructions differ (the resets changed between the two versions)")

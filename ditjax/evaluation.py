@@ -68,13 +68,22 @@ def check_compatible(cfg, env, where: str = "checkpoint") -> None:
         raise MismatchError(f"{where} does not fit task {env.name}: " + "; ".join(problems))
 
 
-def check_same_config(runs: list[LoadedRun]) -> None:
+def check_same_config(runs: list[LoadedRun], text_encoder: str | None = None) -> None:
+    """Runs evaluated together share one compiled program and one instruction table: their policy configs must
+    be equal and, for a language-conditioned config, so must the instruction encoders they were trained with
+    (unless `text_encoder` overrides them all)."""
     first = runs[0]
     for r in runs[1:]:
         if r.cfg != first.cfg:
             diff = [f.name for f in dataclasses.fields(first.cfg) if getattr(first.cfg, f.name) != getattr(r.cfg, f.name)]
             raise MismatchError(f"{r.path} and {first.path} have different policy configs ({diff}); evaluate them "
                                 f"in separate calls")
+        if first.cfg.goal_dim and text_encoder is None and r.meta.get("text_encoder") != first.meta.get("text_encoder"):
+            raise MismatchError(
+                f"{r.path} was trained with instruction encoder {r.meta.get('text_encoder') or 'hashed (built-in)'} "
+                f"and {first.path} with {first.meta.get('text_encoder') or 'hashed (built-in)'}; one table of "
+                "instruction embeddings would be wrong for one of them: evaluate them in separate calls (or pass "
+                "--text-encoder to use one encoder for both)")
 
 
 def stack_params(runs: list[LoadedRun]):

@@ -209,7 +209,8 @@ class Env:
         render=False skips the cameras: the new state keeps the old images (stale) until `observe` is
         called. Closed-loop rollouts that query the policy every k steps render only when it looks.
 
-        A world whose qpos/qvel become non-finite ends its episode as a failure: done=True,
+        A world whose qpos/qvel become non-finite, or that is given a non-finite action (a diverged policy: some
+        tasks' action maps would hide it, e.g. Franka's clip), ends its episode as a failure: done=True,
         success=0, info["diverged"]=True, and its data is frozen at the last (sanitised) state.
         """
         action = jnp.asarray(action, jnp.float32)
@@ -217,7 +218,7 @@ class Env:
         data = old.replace(ctrl=self._ctrl(action))
         data = jax.lax.fori_loop(0, self.n_substeps, lambda _, d: mjx.step(self.mjx_model, d), data)
         data = refresh_poses(self.mjx_model, data)
-        diverged = state.info["diverged"] | ~_all_finite(data)
+        diverged = state.info["diverged"] | ~_all_finite(data) | ~jnp.all(jnp.isfinite(action))
         frozen = jax.tree_util.tree_map(_sanitize, old)
         data = jax.tree_util.tree_map(lambda new, keep: jnp.where(diverged, keep, new), data, frozen)
         reward, success_now, progress = self._evaluate(data)

@@ -238,7 +238,8 @@ class FrankaEnv(core.Env):
         return state.replace(metrics=dict(state.metrics, **extra))
 
     def step(self, state: core.EnvState, action, render: bool = True) -> core.EnvState:
-        ctrl = self.joint_targets(state.data, action)
+        ctrl = self.joint_targets(state.data, action)  # clip_action maps a NaN to 0: pass it on to the base step,
+        ctrl = jnp.where(jnp.all(jnp.isfinite(jnp.asarray(action))), ctrl, jnp.nan)  # which ends the episode
         new = super().step(state, ctrl, render)
         ok = ~new.info["diverged"]
         extra = {k: jnp.where(ok, v, 0.0).astype(jnp.float32) for k, v in self._extra_metrics(new.data).items()}

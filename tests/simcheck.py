@@ -68,14 +68,21 @@ def assert_aloha_matches_c(task, *, batch, atol, world=0):
 
 
 def assert_nan_isolated(step, state, action, *, bad, batch, fields):
-    """A NaN put into world `bad`'s qpos leaves every other world bit-identical and freezes `bad` as diverged.
+    """A NaN put into world `bad`'s qpos, or into its action, leaves every other world bit-identical and freezes
+    `bad` as diverged.
 
     fields: (name, getter) pairs compared across the clean and the dirty run, e.g. ("qpos", lambda s: s.data.qpos).
     """
     dirty = state.replace(data=state.data.replace(qpos=state.data.qpos.at[bad, 2].set(np.nan)))
+    _assert_isolated(step, state, dirty, action, action, bad=bad, batch=batch, fields=fields)
+    _assert_isolated(step, state, state, action, jnp.asarray(action).at[bad, 0].set(np.nan), bad=bad, batch=batch,
+                     fields=fields)
+
+
+def _assert_isolated(step, state, dirty, action, dirty_action, *, bad, batch, fields):
     clean_s, dirty_s = state, dirty
     for _ in range(3):
-        clean_s, dirty_s = step(clean_s, action), step(dirty_s, action)
+        clean_s, dirty_s = step(clean_s, action), step(dirty_s, dirty_action)
     others = np.arange(batch) != bad
     for name, get in fields:
         np.testing.assert_array_equal(np.asarray(get(dirty_s))[others], np.asarray(get(clean_s))[others], err_msg=name)

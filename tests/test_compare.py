@@ -44,10 +44,10 @@ def test_paired_counts_and_interval():
         compare.paired([1, 0], [1, 0, 1])
 
 
-def _report(path, success, *, seed=0, complete=True, runs=("runs/x",), instruction=None):
+def _report(path, success, *, seed=0, complete=True, runs=("runs/x",), instruction=None, steps=400):
     path.mkdir(parents=True, exist_ok=True)
     instruction = [[0] * len(success[0])] * len(success) if instruction is None else instruction
-    rep = {"task": "aloha_insertion", "seed": seed, "episodes": len(success[0]), "runs": list(runs),
+    rep = {"task": "aloha_insertion", "seed": seed, "episodes": len(success[0]), "runs": list(runs), "steps": steps,
            "complete": complete, "episodes_done": len(success[0]),
            "per_episode": {"success": success, "instruction": instruction}}
     (path / "report.json").write_text(json.dumps(rep))
@@ -65,6 +65,9 @@ def test_cli_table_json_and_refusals(tmp_path, capsys):
     other_seed = _report(tmp_path / "s1", [[1, 0, 0, 1, 0, 0]], seed=1)
     assert run_main(compare.main, [str(a), str(other_seed)]) == 2
     assert "not the same episodes: seed 0 != 1" in capsys.readouterr().err
+    shorter = _report(tmp_path / "h", [[1, 0, 0, 1, 0, 0]], steps=300)  # a horizon cut reads as a worse policy
+    with pytest.raises(compare.ComparisonError, match="steps 400 != 300"):
+        compare.main([str(a), str(shorter)])
     partial = _report(tmp_path / "p", [[1, 0, 0, 1, 0, 0]], complete=False)
     with pytest.raises(compare.ComparisonError, match="incomplete"):
         compare.main([str(a), str(partial)])

@@ -38,12 +38,23 @@ def run_dir(tmp_path_factory):
     return run
 
 
-def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path):
+def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path, monkeypatch, capsys):
     out = tmp_path / "eval"
-    # 3 episodes at 2 worlds per call: the second call is padded to 2 worlds and the extra result dropped
-    rc = evaluate.main(["--checkpoint", str(run_dir), "--episodes", "3", "--worlds", "2", "--steps", "4",
-                        "--query-every", "2", "--videos", "1", "--devices", "1", "--out", str(out)])
+    import envs
+    make = envs.make
+
+    def short_make(*args, **kwargs):  # a 4-step task, so that --steps 6 runs past its end
+        env = make(*args, **kwargs)
+        env.horizon = 4
+        return env
+    monkeypatch.setattr(envs, "make", short_make)
+    # 3 episodes at 2 worlds per call: the second call is padded to 2 worlds and the extra result dropped;
+    # 3 videos asked for, of which the first call holds 2; --steps 6 is cut to the task's 4.
+    rc = evaluate.main(["--checkpoint", str(run_dir), "--episodes", "3", "--worlds", "2", "--steps", "6",
+                        "--query-every", "2", "--videos", "3", "--devices", "1", "--out", str(out)])
     assert rc == 0
+    printed = capsys.readouterr().out
+    assert "videos: 2 (the first compiled call's episodes" in printed and "running 4" in printed
     report = json.loads((out / "report.json").read_text())
     assert report["task"] == TASK and report["episodes"] == 3 and report["steps"] == 4
     assert report["devices"] == 1 and report["query_every"] == 2
@@ -65,8 +76,10 @@ def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path):
     assert stages["names"] == ["right touches", "lifted", "left touches", "transferred"]
     reached = np.array(stages["reached"][0])  # share with stage >= k: nested; the last one is success
     assert reached.shape == (4,) and np.all(np.diff(reached) <= 0) and abs(reached[-1] - per_seed[0]["success"]) < 1e-6
-    video = out / "run0_episode0.mp4"
-    assert video.exists() and video.stat().st_size > 1000
+    for e in (0, 1):
+        video = out / f"run0_episode{e}.mp4"
+        assert video.exists() and video.stat().st_size > 1000
+    assert not (out / "run0_episode2.mp4").exists()
 
 
 def test_a_crash_keeps_the_episodes_already_done(run_dir, tmp_path, monkeypatch):

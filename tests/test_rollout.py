@@ -1,6 +1,7 @@
 """Closed-loop rollout: an expert-replaying policy reproduces the expert; seeds stack; mismatches are named."""
 
 import dataclasses
+from pathlib import Path
 from typing import NamedTuple
 
 import jax
@@ -118,6 +119,23 @@ def test_mismatched_checkpoint_is_named(tiny):
         ev.check_compatible(dataclasses.replace(cfg, action_dim=7), env)
     with pytest.raises(ev.MismatchError, match="cam_top"):
         ev.check_compatible(dataclasses.replace(cfg, cameras=("cam_top",)), env)
+
+
+def test_runs_evaluated_together_share_config_and_instruction_encoder(tiny):
+    """One compiled program and one instruction table serve all runs: a different config, or (for a
+    language-conditioned one) a different instruction encoder, is refused unless --text-encoder overrides it."""
+    cfg = tiny[1].cfg
+    lang = dataclasses.replace(cfg, goal_dim=768)
+
+    def run(c, encoder):
+        return ev.LoadedRun(path=Path(f"runs/{encoder}"), cfg=c, params={}, meta={"text_encoder": encoder}, stats={})
+    ev.check_same_config([run(cfg, None), run(cfg, "bert")])          # no instructions read: encoders don't matter
+    ev.check_same_config([run(lang, "bert"), run(lang, "bert")])
+    with pytest.raises(ev.MismatchError, match="different policy configs \(\['goal_dim'\]\)"):
+        ev.check_same_config([run(cfg, None), run(lang, None)])
+    with pytest.raises(ev.MismatchError, match="instruction encoder bert and runs/None with hashed"):
+        ev.check_same_config([run(lang, None), run(lang, "bert")])
+    ev.check_same_config([run(lang, None), run(lang, "bert")], text_encoder="bert")
 
 
 def test_bad_rollout_arguments(tiny):
