@@ -100,6 +100,27 @@ def ddim_step(schedule: Schedule, x_t, eps, t, t_prev, *, clip: float | None = 1
     return (jnp.sqrt(abar_prev) * x0 + jnp.sqrt(1.0 - abar_prev) * eps32).astype(x_t.dtype)
 
 
+def _per_row(key) -> bool:
+    typed = jax.dtypes.issubdtype(key.dtype, jax.dtypes.prng_key)
+    return key.ndim == (1 if typed else 2)
+
+
+def initial_noise(key, n: int, shape: tuple) -> tuple[jax.Array, jax.Array]:
+    """(x_T ~ N(0, I) f32[n, *shape], a key for the sampler's steps).
+
+    key: one key, or a key per row ([n, 2] raw, [n] typed): then row i's noise comes from key i alone, so an
+    episode's sampling noise does not depend on which other rows share the batch (closed-loop rollouts pass a
+    key per world). The steps' key is then row 0's; deterministic DDIM does not use it.
+    """
+    if _per_row(key):
+        if key.shape[0] != n:
+            raise ValueError(f"initial_noise: {key.shape[0]} keys for a batch of {n}")
+        k_noise, k_steps = jax.vmap(jax.random.split, out_axes=1)(key)
+        return jax.vmap(lambda k: jax.random.normal(k, shape, jnp.float32))(k_noise), k_steps[0]
+    k_noise, k_steps = jax.random.split(key)
+    return jax.random.normal(k_noise, (n,) + tuple(shape), jnp.float32), k_steps
+
+
 def ddim_sample(eps_fn: Callable, schedule: Schedule, x_T, key, *, steps: int, clip: float | None = 1.0,
                 per_step=None, unroll: int | bool = 1):
     """Run K DDIM steps from x_T as one `lax.scan` over descending timesteps with (x, key) as the carry.

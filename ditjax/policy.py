@@ -150,7 +150,8 @@ class Policy(NamedTuple):
     cfg: PolicyConfig
     init: Callable      # (key) -> params
     loss: Callable      # (params, batch, key, *, train=True) -> (loss, metrics dict)
-    sample: Callable    # (params, obs, key, *, steps=None) -> actions [B, chunk, A] (normalised space)
+    # (params, obs, key, *, steps=None) -> actions [B, chunk, A] (normalised space); key: one, or one per row
+    sample: Callable
 
 
 def count_params(params) -> int:
@@ -389,11 +390,10 @@ def _make_dit(cfg: PolicyConfig) -> Policy:
                 raise ValueError(f"sample(fused={fused!r}): {why}; pass fused=False")
         vmap_cameras = (n == 1) if vmap_cameras is None else bool(vmap_cameras)
         steps = cfg.sample_steps if steps is None else int(steps)
-        k_noise, k_steps = jax.random.split(key)
+        x_T, k_steps = diffusion.initial_noise(key, n, (cfg.chunk, cfg.action_dim))  # key: one, or one per row
         p = inference_params(cfg, params)
         net = p["noise_net"]
         enc = dit.encode(net, obs_encoder_apply(p, cfg, obs, dtype=dtype, vmap_cameras=vmap_cameras), cfg)
-        x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)
         if plan and cfg.decoder in dit.PLANNED_DECODERS:
             ts_np = diffusion.ddim_timesteps(cfg.train_timesteps, steps)
             per_step = dit.decode_plan(net, enc, jnp.asarray(ts_np), cfg)

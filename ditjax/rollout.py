@@ -1,7 +1,8 @@
 """Closed-loop evaluation: render, tokenize, denoise, ensemble and step physics as one `lax.scan`.
 
 `rollout` runs a batch of worlds (one key each) for `steps` control steps. The policy is queried every
-`query_every` steps on the whole batch at once; between queries the executed action comes from either
+`query_every` steps on the whole batch at once, with a key per world (`policy.sample` takes [B, 2] keys), so
+an episode's reset and sampling noise come from its own key whatever batch it runs in; between queries the executed action comes from either
 the newest chunk (`ensemble="none"`, chunked execution) or ACT's temporal ensembling (`ensemble="exp"`).
 
 Temporal ensembling (Zhao et al. 2023, ACT sec. 3.3): the action for time tau averages every chunk that
@@ -80,7 +81,7 @@ class Carry:
     length_B: jax.Array
     success_step_B: jax.Array  # int32[B]: steps taken when success last changed; -1 while it is 0
     diverged_B: jax.Array
-    key: jax.Array
+    key: jax.Array         # [B, 2]: each world's policy key (its sampling noise depends on nothing else)
 
 
 def _where_tree(mask_B, new, old):
@@ -132,7 +133,7 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         return obs
 
     def query(carry: Carry, t):
-        key = jax.random.fold_in(carry.key, t)
+        key = jax.vmap(jax.random.fold_in, in_axes=(0, None))(carry.key, t)  # a key per world (see `rollout`)
         # Steps run without cameras; the worlds are rendered only here, when the policy looks.
         env_state = jax.vmap(env.observe)(carry.env_state)
         carry = dataclasses.replace(carry, env_state=env_state)
@@ -188,7 +189,7 @@ def rollout(policy, params, env, keys, *, steps: int | None = None, query_every:
         done_B=jnp.zeros((n,), bool), success_B=state0.success.astype(jnp.float32),
         progress_B=state0.metrics["progress"].astype(jnp.float32), length_B=jnp.zeros((n,), jnp.int32),
         success_step_B=jnp.where(state0.success > 0, 0, -1).astype(jnp.int32),
-        diverged_B=state0.info["diverged"], key=k_pol[0])
+        diverged_B=state0.info["diverged"], key=k_pol)
     carry, recorded = jax.lax.scan(body, carry0, jnp.arange(steps))
     result = {"success": carry.success_B, "progress": carry.progress_B, "length": carry.length_B,
               "success_step": carry.success_step_B, "stage": carry.env_state.metrics["stage"],

@@ -107,6 +107,27 @@ def test_stacked_seeds_equal_separate_calls(tiny):
     assert both["frames"]["images"]["cam_high"].shape == (2, 6, 1, 32, 32, 3)
     # different seeds act differently
     assert not np.allclose(np.asarray(both["frames"]["action"][0]), np.asarray(both["frames"]["action"][1]))
+    # An episode depends only on its own key: world 0 run alone acts as it did beside world 1 (the policy's
+    # noise is drawn per world, not for the batch; only float round-off of the batch size remains).
+    alone = single(p0, keys[:1])
+    np.testing.assert_allclose(np.asarray(alone["frames"]["action"]), np.asarray(single(p0, keys)["frames"]["action"]),
+                               rtol=1e-4, atol=2e-4)
+
+
+def test_noise_per_row_key_ignores_the_rest_of_the_batch():
+    from ditjax import diffusion
+    keys = jax.random.split(jax.random.PRNGKey(4), 3)
+    x, k_steps = diffusion.initial_noise(keys, 3, (5, 2))
+    assert x.shape == (3, 5, 2) and k_steps.shape == (2,)
+    for i in range(3):
+        np.testing.assert_array_equal(np.asarray(x[i]), np.asarray(diffusion.initial_noise(keys[i:i + 1], 1, (5, 2))[0][0]))
+    assert not np.allclose(np.asarray(x[0]), np.asarray(x[1]))
+    one, _ = diffusion.initial_noise(keys[0], 3, (5, 2))  # one key: the batch's noise as before
+    assert one.shape == (3, 5, 2)
+    typed = jax.random.split(jax.random.key(4), 3)
+    assert diffusion.initial_noise(typed, 3, (5, 2))[0].shape == (3, 5, 2)
+    with pytest.raises(ValueError, match="2 keys for a batch of 3"):
+        diffusion.initial_noise(keys[:2], 3, (5, 2))
 
 
 def test_mismatched_checkpoint_is_named(tiny):

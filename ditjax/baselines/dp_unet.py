@@ -249,8 +249,7 @@ def diffusion_policy(cfg, init_fn, condition, predict) -> Policy:
         steps = cfg.sample_steps if steps is None else int(steps)
         p = policy.inference_params(cfg, params)
         cond = condition(p, obs, dtype, key=None, train=False)  # once per call, reused by every denoising step
-        k_noise, k_steps = jax.random.split(key)
-        x_T = jax.random.normal(k_noise, (n, cfg.chunk, cfg.action_dim), jnp.float32)
+        x_T, k_steps = diffusion.initial_noise(key, n, (cfg.chunk, cfg.action_dim))  # key: one, or one per row
 
         def eps_fn(x_t, t_B, _key):
             return predict(p, x_t.astype(dtype), t_B, cond, key=None, train=False).astype(jnp.float32)
