@@ -2,8 +2,9 @@
 
 `rollout` runs a batch of worlds (one key each) for `steps` control steps. The policy is queried every
 `query_every` steps on the whole batch at once, with a key per world (`policy.sample` takes [B, 2] keys), so
-an episode's reset and sampling noise come from its own key whatever batch it runs in; between queries the executed action comes from either
-the newest chunk (`ensemble="none"`, chunked execution) or ACT's temporal ensembling (`ensemble="exp"`).
+an episode's reset and sampling noise come from its own key whatever batch it runs in. Between queries the
+executed action comes from either the newest chunk (`ensemble="none"`, chunked execution) or ACT's temporal
+ensembling (`ensemble="exp"`).
 
 Temporal ensembling (Zhao et al. 2023, ACT sec. 3.3): the action for time tau averages every chunk that
 covers tau, weighted exp(-m * i) with i = 0 for the oldest chunk. Chunks are issued every q steps, so a
