@@ -6,6 +6,8 @@
 #   weight exp(-m*i) of the evaluations, 0.01; see benchmarks/eval_settings.sh), SEED (training seed, 0; a seed
 #   other than 0 suffixes the run folder and output names with _s<SEED>);
 #   CHUNKED=1 adds a second evaluation with chunked execution (no ensembling, a query every 10 steps);
+#   ACT_PROTOCOL=1 adds an evaluation under ACT's own protocol (no ensembling, a query every 100 steps: the
+#   chunk runs open loop), on the same episodes, into ${NAME}_report_act.json;
 #   TRAIN_EXTRA adds train.py arguments (e.g. TRAIN_EXTRA="--eval-every 2000 --eval-episodes 100"; with periodic
 #   evaluation, the best one, RUN/best, is evaluated too, into ${NAME}_best_report.json);
 #   DEVICE_DATA (1: the decoded dataset is copied to the GPU once and batches are gathered there, train.py
@@ -68,4 +70,11 @@ if [ "${CHUNKED:-0}" = 1 ]; then
     --out "$RUN/eval_chunked" 2>&1 | grep -v "it/s\|ep/s" | tail -8
   echo "chunked evaluation took $((SECONDS - t3)) s"
   cp "$RUN/eval_chunked/report.json" "$OUT/${NAME}_report_chunked.json"
+fi
+if [ "${ACT_PROTOCOL:-0}" = 1 ]; then
+  t5=$SECONDS
+  python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-every 100 --ensemble none --videos 0 \
+    --out "$RUN/eval_act" 2>&1 | grep -v "it/s\|ep/s" | tail -8
+  echo "evaluation under ACT's protocol took $((SECONDS - t5)) s"
+  cp "$RUN/eval_act/report.json" "$OUT/${NAME}_report_act.json"
 fi

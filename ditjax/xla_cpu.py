@@ -7,8 +7,9 @@
    long chain (the Franka arm) into a few loop fusions that recompute each parent's pose for every child
    element. `mjx.kinematics` of 8 Franka worlds took 1,032 ms with them and 2.98 ms without (2-core CPU, jaxlib
    0.10.2), and its compilation 20.8 s instead of 9.4 s; the ALOHA chains were not affected (3.2 ms).
-   An XLA_FLAGS entry that jaxlib does not know aborts the process, so this one is added only where every
-   jaxlib library that parses XLA_FLAGS names it.
+   An XLA_FLAGS entry that jaxlib does not know aborts the process, so this one is added only where a child
+   process started JAX's backends with it (`flag_known`). Finding the flag's name in jaxlib's libraries is not
+   enough: the GPU image's jaxlib 0.11 names it and still aborts on it ("Unknown flag in XLA_FLAGS").
 
 Both flags concern the CPU backend only; GPU programs are unaffected. A value the user already set wins.
 """
@@ -17,8 +18,11 @@ from __future__ import annotations
 
 import functools
 import glob
+import json
 import mmap
 import os
+import subprocess
+import sys
 from typing import MutableMapping
 
 EIGEN_FLAG = "--xla_cpu_multi_thread_eigen"
@@ -26,10 +30,10 @@ FUSION_FLAG = "--xla_cpu_use_fusion_emitters"
 FLAGS = ((EIGEN_FLAG, "false"), (FUSION_FLAG, "false"))
 
 
-@functools.lru_cache(maxsize=None)
-def flag_known(flag: str) -> bool:
-    """Whether the installed jaxlib parses `flag` (searched for in the libraries that parse XLA_FLAGS: those
-    that also name the Eigen flag, which every jaxlib since 0.4 has)."""
+def _named_in_jaxlib(flag: str) -> bool:
+    """Whether every library that parses XLA_FLAGS (those that also name the Eigen flag, which every jaxlib
+    since 0.4 has) contains the flag's name: a cheap first filter; a library may name a flag it no longer
+    accepts."""
     import jaxlib
     roots = [os.path.dirname(jaxlib.__file__)]
     try:
@@ -49,6 +53,64 @@ def flag_known(flag: str) -> bool:
                 if m.find(name) < 0:
                     return False
     return parsers > 0
+
+
+def _installation_key() -> str:
+    """jaxlib's version and every installed JAX plugin's distribution and version: what decides which flags
+    parse."""
+    from importlib import metadata
+    names = sorted(d.metadata["Name"] or "" for d in metadata.distributions()
+                   if (d.metadata["Name"] or "").lower().replace("_", "-").startswith(("jaxlib", "jax-cuda", "jax-rocm",
+                                                                                        "libtpu")))
+    return ";".join(f"{n}=={metadata.version(n)}" for n in names) + f";{sys.executable}"
+
+
+def _cache_path() -> str:
+    root = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(root, "ditjax", "xla_flags.json")
+
+
+def _probe(flag: str, timeout_s: float = 300.0) -> bool:
+    """Start JAX's backends in a child process with `flag` set (and the caller's other XLA_FLAGS): an unknown
+    flag aborts it."""
+    env = dict(os.environ)
+    env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {flag}=false".strip()
+    try:
+        r = subprocess.run([sys.executable, "-c", "import jax; jax.devices(); import jax.numpy as j; j.zeros(1)"],
+                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=timeout_s)
+    except (OSError, subprocess.TimeoutExpired):
+        return False
+    return r.returncode == 0
+
+
+@functools.lru_cache(maxsize=None)
+def flag_known(flag: str) -> bool:
+    """Whether the installed jaxlib accepts `flag` in XLA_FLAGS: its name is in jaxlib's libraries and a child
+    process started JAX's backends with it. The child's answer is cached per installation (jaxlib and plugin
+    versions, interpreter) in ~/.cache/ditjax/xla_flags.json, so it runs once per machine and environment;
+    a cache that cannot be read or written only costs the child again."""
+    if not _named_in_jaxlib(flag):
+        return False
+    path, key = _cache_path(), f"{_installation_key()}|{flag}"
+    try:
+        with open(path) as f:
+            cache = json.load(f)
+        if not isinstance(cache, dict):
+            cache = {}
+    except (OSError, ValueError):
+        cache = {}
+    if isinstance(cache.get(key), bool):
+        return cache[key]
+    cache[key] = ok = _probe(flag)
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        tmp = f"{path}.{os.getpid()}.tmp"
+        with open(tmp, "w") as f:
+            json.dump(cache, f, indent=1, sort_keys=True)
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    return ok
 
 
 def set_cpu_flags(environ: MutableMapping[str, str] = os.environ, known=flag_known) -> list[str]:

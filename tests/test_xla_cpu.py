@@ -1,5 +1,9 @@
-"""XLA:CPU flags: each is added once, a user's own setting is kept, and a flag jaxlib does not know is left out."""
+"""XLA:CPU flags: each is added once, a user's own setting is kept, and a flag jaxlib does not accept (its name absent
+from its libraries, or a child process that started JAX with it aborted) is left out."""
 
+import json
+
+from ditjax import xla_cpu
 from ditjax.xla_cpu import EIGEN_FLAG, FUSION_FLAG, flag_known, set_cpu_flags
 
 BOTH = f"{EIGEN_FLAG}=false {FUSION_FLAG}=false"
@@ -28,3 +32,27 @@ def test_a_flag_jaxlib_does_not_know_is_left_out():
     env = {}
     assert set_cpu_flags(env, lambda flag: False) == [EIGEN_FLAG] and env["XLA_FLAGS"] == f"{EIGEN_FLAG}=false"
     assert flag_known(EIGEN_FLAG) and not flag_known("--xla_cpu_no_such_flag_in_any_jaxlib")
+
+
+def test_probe_starts_jax_with_the_flag_and_rejects_an_unknown_one():
+    # the probe, not the name search, is what catches a flag jaxlib names but no longer accepts (jaxlib 0.11)
+    assert xla_cpu._probe(EIGEN_FLAG) and not xla_cpu._probe("--xla_cpu_no_such_flag_in_any_jaxlib")
+
+
+def test_probe_answer_is_cached_per_installation(tmp_path, monkeypatch):
+    calls = []
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
+    monkeypatch.setattr(xla_cpu, "_named_in_jaxlib", lambda flag: True)
+    monkeypatch.setattr(xla_cpu, "_probe", lambda flag: calls.append(flag) or flag == EIGEN_FLAG)
+    try:
+        xla_cpu.flag_known.cache_clear()
+        assert flag_known(EIGEN_FLAG) and not flag_known(FUSION_FLAG) and len(calls) == 2
+        xla_cpu.flag_known.cache_clear()                     # a new process: read from the file, no child
+        assert flag_known(EIGEN_FLAG) and not flag_known(FUSION_FLAG) and len(calls) == 2
+        cache = json.loads((tmp_path / "ditjax" / "xla_flags.json").read_text())
+        assert sorted(cache.values()) == [False, True]
+        (tmp_path / "ditjax" / "xla_flags.json").write_text("[not json")   # a damaged cache costs a child again
+        xla_cpu.flag_known.cache_clear()
+        assert flag_known(EIGEN_FLAG) and len(calls) == 3
+    finally:
+        xla_cpu.flag_known.cache_clear()
