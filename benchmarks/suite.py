@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import fnmatch
 import json
+import os
 import sys
 import time
 from pathlib import Path
@@ -331,6 +332,20 @@ def _perturbed(params, scale=0.02):
                                      for a, k in zip(leaves, keys)])
 
 
+def _dump_hlo(spec, compiled):
+    """Write the compiled program's optimised HLO (gzip text) to $SUITE_HLO_DIR/<spec["dump_hlo"]>.hlo.txt.gz,
+    so the fusion names in the case's kernel profile can be looked up: which tensors each one reads and
+    writes."""
+    import gzip
+    import os
+    root = os.environ.get("SUITE_HLO_DIR")
+    if not (root and spec.get("dump_hlo")):
+        return
+    os.makedirs(root, exist_ok=True)
+    with gzip.open(os.path.join(root, f"{spec['dump_hlo']}.hlo.txt.gz"), "wt") as f:
+        f.write(compiled.as_text())
+
+
 def setup_latency_ours(spec):
     _apply_variant(spec)
     import jax
@@ -361,6 +376,7 @@ def setup_latency_ours(spec):
     # counted on the XLA decoder: the same model, and the count does not look inside Pallas kernels
     flops = model_flops(lambda: lambda p, o, k: sample(p, o, k, fused=False), params, obs, key)
     fn = jax.jit(sample).lower(params, obs, key).compile()
+    _dump_hlo(spec, fn)
     check = {}
     if spec.get("fused") and batch <= 64:  # the Pallas kernels against the XLA decoder, same inputs, on this card
         # (not at rollout batches: a second program of that size would double the case's compile time)
@@ -719,7 +735,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         # the policy query alone at the rollout's batch, with a kernel profile: what the q = 1 rows spend on it
         n_query = max(sc["worlds"])
         second.append(lat(f"roll_query_{n_query}", n_query, "bf16",
-                          f"plan (default), one rollout query of {n_query} worlds", mem=0.3, iters=10, profile=3))
+                          f"plan (default), one rollout query of {n_query} worlds", mem=0.3, iters=10, profile=3,
+                          dump_hlo=f"roll_query_{n_query}"))
         second.append(lat(f"roll_query_{n_query}_triton", n_query, "bf16",
                           f"plan + Triton GEMMs with fusions, one rollout query of {n_query} worlds", mem=0.3,
                           iters=10, env=TRITON_ANY, profile=3))
@@ -811,6 +828,7 @@ def run_suite(groups, out: Path, *, reference=None, task="aloha_transfer_cube", 
               end_s=None):
     """Build the cases of `groups` (filtered by glob `patterns`), run them, keep the tables in `out`."""
     out.mkdir(parents=True, exist_ok=True)
+    os.environ["SUITE_HLO_DIR"] = str(out / "hlo")  # read by the workers of cases with dump_hlo (_dump_hlo)
     todo = select(cases(groups, reference, task, rollout_steps, scale), patterns)
     results = []
 

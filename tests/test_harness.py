@@ -122,3 +122,21 @@ def test_train_table_compares_back_to_back_times_with_the_reference_too(tmp_path
     cells = [c.strip() for c in ours.strip("|").split("|")]
     assert cells[10:13] == ["2", "40", "1.25"]   # x ref best (synced), ms back to back, x ref best back to back
     assert cells[8] == "0.5"                     # MFU: 9 TFLOP in 30 ms of a 600 TFLOP/s card
+
+
+def test_suite_dumps_the_optimised_hlo_only_for_cases_that_ask(tmp_path, monkeypatch):
+    import gzip
+
+    import suite
+
+    class Compiled:
+        def as_text(self):
+            return "HloModule jit_sample\nfused_computation.1 {}\n"
+    monkeypatch.setenv("SUITE_HLO_DIR", str(tmp_path / "hlo"))
+    suite._dump_hlo({"kind": "latency"}, Compiled())                       # no dump_hlo: nothing written
+    assert not (tmp_path / "hlo").exists()
+    suite._dump_hlo({"kind": "latency", "dump_hlo": "roll_query_1024"}, Compiled())
+    with gzip.open(tmp_path / "hlo" / "roll_query_1024.hlo.txt.gz", "rt") as f:
+        assert f.read() == Compiled().as_text()
+    names = [c.name for c in suite.cases(["rollout"], None, "aloha_transfer_cube", 20) if c.spec.get("dump_hlo")]
+    assert names == ["roll_query_1024"]
