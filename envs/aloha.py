@@ -26,6 +26,52 @@ ACTION_DIM = 14
 ROBOT = "aloha"
 
 
+GRIPPER_BODIES = ("wrist_link", "gripper_link", "left_finger_link", "right_finger_link")
+PAD = dict(condim=4, friction=[1, 1, 0.01, 0.0001, 0.0001], solref=[0.01, 1])   # the task files' pad pairs
+SLIDE = dict(friction=[1, 1, 0.005, 0.0001, 0.0001])                             # their object-table pairs
+
+
+def gripper_geoms(spec: mujoco.MjSpec, arm: str) -> list[str]:
+    """The names of `arm`'s wrist, gripper and finger geoms, naming the unnamed ones `<body>/geom<i>`."""
+    names = []
+    for body in GRIPPER_BODIES:
+        for i, geom in enumerate(spec.body(f"{arm}/{body}").geoms):
+            if not geom.name:
+                geom.name = f"{arm}/{body}/geom{i}"
+            names.append(geom.name)
+    return names
+
+
+def act_like_contacts(spec: mujoco.MjSpec, objects) -> int:
+    """Adds the contacts that ACT's scenes have and the listed-pairs model leaves out, near the hands: both
+    grippers (wrist, gripper and finger geoms) against the table, against each other and against every
+    object geom in `objects`, and every object geom against the table. Pairs the task file already lists keep
+    their settings; a new pair with a finger pad gets the pads' settings, the rest the table pairs'. The arm
+    links above the wrist still pass through everything (ACT: they collide too). Returns the pairs added."""
+    have = {frozenset((p.geomname1, p.geomname2)) for p in spec.pairs}
+    added = 0
+
+    def add(a, b):
+        nonlocal added
+        if a == b or frozenset((a, b)) in have:
+            return
+        have.add(frozenset((a, b)))
+        spec.add_pair(geomname1=a, geomname2=b, **(PAD if a.endswith("_pad") or b.endswith("_pad") else SLIDE))
+        added += 1
+
+    hands = {arm: gripper_geoms(spec, arm) for arm in ARMS}
+    for g in hands["left"] + hands["right"]:
+        add(g, "table")
+    for a in hands["left"]:
+        for b in hands["right"]:
+            add(a, b)
+    for obj in objects:
+        add(obj, "table")
+        for g in hands["left"] + hands["right"]:
+            add(obj, g)
+    return added
+
+
 def gripper_normalize(finger_pos):
     """Finger slide position (m) -> opening in [0, 1] (ACT's PUPPET_GRIPPER_POSITION_NORMALIZE_FN)."""
     return (finger_pos - GRIPPER_CLOSE) / (GRIPPER_OPEN - GRIPPER_CLOSE)
@@ -197,9 +243,16 @@ class AlohaEnv(core.Env):
     control_dt = 0.02      # ACT constants.DT
     horizon = 400          # ACT episode_len for both sim tasks
     xml: str = ""
+    # "listed": only the task MJCF's <pair>s collide (ACT's task logic on a lighter contact model);
+    # "act": also every gripper body against the table, the other gripper and every object (act_like_contacts)
+    contacts: str = "listed"
+    objects: tuple = ()    # the task's object geoms, for contacts="act"
 
     def __init__(self, **kw):
-        super().__init__(core.load_model(self.xml), **kw)
+        if self.contacts not in ("listed", "act"):
+            raise ValueError(f"{self.name}: contacts={self.contacts!r}; expected 'listed' or 'act'")
+        edit = (lambda spec: act_like_contacts(spec, self.objects)) if self.contacts == "act" else None
+        super().__init__(core.load_model(self.xml, edit), **kw)
         m = self.mj_model
         self.kinematics = {arm: ArmKinematics.from_model(m, arm) for arm in ARMS}
         self.ee_site = {arm: m.site(f"{arm}/ee").id for arm in ARMS}

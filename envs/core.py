@@ -70,12 +70,17 @@ jax.tree_util.register_dataclass(
 ASSETS = os.path.join(os.path.dirname(__file__), "assets")
 
 
-def load_model(task_xml: str) -> mujoco.MjModel:
-    """Loads `envs/assets/<task_xml>` (which includes its robot's MJCF) as an MjModel."""
+def load_model(task_xml: str, edit=None) -> mujoco.MjModel:
+    """Loads `envs/assets/<task_xml>` (which includes its robot's MJCF) as an MjModel. `edit(spec)`, if given,
+    changes the `mujoco.MjSpec` before it is compiled (a task variant's extra contact pairs)."""
     path = os.path.join(ASSETS, task_xml)
     if not os.path.exists(path):
         raise FileNotFoundError(f"MJCF {path!r} not found; expected one of {sorted(os.listdir(ASSETS))}")
-    return mujoco.MjModel.from_xml_path(path)
+    if edit is None:
+        return mujoco.MjModel.from_xml_path(path)
+    spec = mujoco.MjSpec.from_file(path)
+    edit(spec)
+    return spec.compile()
 
 
 def contact_arrays(data):

@@ -284,9 +284,10 @@ _EXPERTS = {"aloha_transfer_cube": _transfer_cube_expert, "aloha_insertion": _in
 
 def make_expert(env) -> Expert:
     """The scripted expert of `env`'s task."""
-    if env.name not in _EXPERTS:
+    name = getattr(env, "expert_task", env.name)   # a task variant uses its base task's expert
+    if name not in _EXPERTS:
         raise ValueError(f"no scripted expert for task {env.name!r}; available: {tuple(_EXPERTS)}")
-    return _EXPERTS[env.name](env)
+    return _EXPERTS[name](env)
 
 
 def _rollout_fn(env, expert):

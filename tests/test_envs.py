@@ -163,3 +163,47 @@ def test_gripper_mapping_round_trip():
     assert float(ctrl[6]) == pytest.approx(-float(ctrl[7])) and float(ctrl[14]) == pytest.approx(-float(ctrl[15]))
     assert aloha.gripper_normalize(aloha.GRIPPER_OPEN) == pytest.approx(1.0)
     assert aloha.gripper_normalize(aloha.GRIPPER_CLOSE) == pytest.approx(0.0)
+
+
+def _contacts_at_the_table(name):
+    """The geom pairs MuJoCo C finds with the left gripper pushed 5 mm into the table (no stepping)."""
+    m = envs.make(name, cameras=()).mj_model
+    d = mujoco.MjData(m)
+    d.qpos[:16] = aloha.START_ARM_POSE
+    d.qpos[1], d.qpos[2], d.qpos[4] = 0.48, 0.3, 1.0      # shoulder, elbow, wrist: the left ee at z = -5 mm
+    mujoco.mj_forward(m, d)
+    assert d.site_xpos[m.site("left/ee").id][2] < 0.0
+    return m, {frozenset((m.geom(c.geom1).name, m.geom(c.geom2).name)) for c in d.contact[:d.ncon]}
+
+
+@pytest.mark.parametrize("base, variant", [("aloha_transfer_cube", "aloha_transfer_cube_act_contacts"),
+                                           ("aloha_insertion", "aloha_insertion_act_contacts")])
+def test_act_contacts_variant_keeps_the_task_and_adds_hand_contacts(base, variant):
+    mb, listed = _contacts_at_the_table(base)
+    mv, act = _contacts_at_the_table(variant)
+    pad_table = {frozenset(("table", "left/left_pad")), frozenset(("table", "left/right_pad"))}
+    assert not listed & pad_table and pad_table <= act       # the fingers stop at the table only in the variant
+    pairs = lambda m: {frozenset((m.geom(int(a)).name, m.geom(int(b)).name)): (int(c), tuple(f)) for a, b, c, f in
+                       zip(m.pair_geom1, m.pair_geom2, m.pair_dim, np.round(m.pair_friction, 6))}
+    pb, pv = pairs(mb), pairs(mv)
+    assert all(pv[k] == v for k, v in pb.items())             # every listed pair kept, with its settings
+    cls, base_cls = REGISTRY[variant], REGISTRY[base]
+    hands = {arm: [n for n in (mv.geom(i).name for i in range(mv.ngeom)) if n.startswith(arm + "/")]
+             for arm in ("left", "right")}
+    assert len(hands["left"]) == len(hands["right"]) == 5     # wrist box, two gripper boxes, two pads
+    assert all(frozenset((a, b)) in pv for a in hands["left"] for b in hands["right"])
+    for obj in cls.objects:                                   # each object meets both whole hands and the table
+        assert all(frozenset((obj, g)) in pv for g in hands["left"] + hands["right"])
+        assert frozenset((obj, "table")) in pv
+    assert issubclass(cls, base_cls) and cls.expert_task == base and cls.stages == base_cls.stages
+    # nothing else changed: same bodies, joints, actuators, geoms and options (the unnamed geoms are named)
+    assert (mv.nbody, mv.njnt, mv.nu, mv.ngeom, mv.nq) == (mb.nbody, mb.njnt, mb.nu, mb.ngeom, mb.nq)
+    assert mv.opt.timestep == mb.opt.timestep and np.array_equal(mv.geom_size, mb.geom_size)
+    assert mv.npair > mb.npair
+
+
+def test_unknown_contacts_setting_is_refused():
+    class Bad(transfer_cube.TransferCube):
+        contacts = "everything"
+    with pytest.raises(ValueError, match="contacts='everything'"):
+        Bad(cameras=())

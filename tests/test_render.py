@@ -170,7 +170,9 @@ def _tasks():
         import envs
     except Exception:  # noqa: BLE001  (the envs package is optional for these tests)
         return []
-    return list(getattr(envs, "TASKS", ()))
+    from envs.tasks import REGISTRY
+    # a contact variant renders its base task's scene (the same geoms), so it is not rendered again
+    return [t for t in getattr(envs, "TASKS", ()) if getattr(REGISTRY[t], "contacts", "listed") == "listed"]
 
 
 @pytest.mark.parametrize("task", _tasks())

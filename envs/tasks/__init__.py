@@ -3,11 +3,11 @@ uncap and sushi cut, and the Franka toast and wipe tasks; one module per task.""
 
 from envs.tasks.franka_toast import FrankaToast
 from envs.tasks.franka_wipe import FrankaWipe
-from envs.tasks.insertion import Insertion
+from envs.tasks.insertion import Insertion, InsertionActContacts
 from envs.tasks.pen_uncap import PenUncap
 from envs.tasks.pick_place import PickPlace
 from envs.tasks.sushi_cut import SushiCut
-from envs.tasks.transfer_cube import TransferCube
+from envs.tasks.transfer_cube import TransferCube, TransferCubeActContacts
 
 REGISTRY = {cls.name: cls for cls in (TransferCube, Insertion, PickPlace, PenUncap, SushiCut, FrankaToast,
-                                               FrankaWipe)}
+                                               FrankaWipe, TransferCubeActContacts, InsertionActContacts)}

@@ -75,3 +75,14 @@ class Insertion(aloha.AlohaEnv):
         shaped = jnp.select([reward == 0, reward == 1, reward == 2, reward == 3], [reach, lift, align, align], 0.0)
         progress = jnp.minimum(1.0, (reward + 0.9 * shaped) / 4.0)
         return reward, pin, progress
+
+
+class InsertionActContacts(Insertion):
+    """`aloha_insertion` with contacts closer to ACT's scene (`aloha.act_like_contacts`): both grippers also
+    collide with the table, with each other, with the peg and with every socket plate, and every plate with
+    the table. Same task logic, spawn, expert and success rule."""
+
+    name = "aloha_insertion_act_contacts"
+    contacts = "act"
+    objects = ("red_peg", "socket-1", "socket-2", "socket-3", "socket-4")
+    expert_task = "aloha_insertion"

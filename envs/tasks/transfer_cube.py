@@ -56,3 +56,14 @@ class TransferCube(aloha.AlohaEnv):
                             [reach_right, lift, reach_left, lift], 0.0)
         progress = jnp.minimum(1.0, (reward + 0.9 * shaped) / 4.0)
         return reward, left & ~table, progress
+
+
+class TransferCubeActContacts(TransferCube):
+    """`aloha_transfer_cube` with contacts closer to ACT's scene (`aloha.act_like_contacts`): both grippers also
+    collide with the table, with each other and with the cube (not only the pads). Same task logic, spawn,
+    expert and success rule."""
+
+    name = "aloha_transfer_cube_act_contacts"
+    contacts = "act"
+    objects = ("red_box",)
+    expert_task = "aloha_transfer_cube"
