@@ -116,8 +116,10 @@ def init(key, cfg, n_obs_tokens: int):
         "time_net": {"fc1": nn.dense_init(kt1, cfg.time_dim, d, init="torch"),
                      "fc2": nn.dense_init(kt2, d, d, init="torch")},
         "ac_proj": {"fc1": nn.dense_init(ka1, a, a, init="torch"), "fc2": nn.dense_init(ka2, a, d, init="torch")},
-        "encoder": [post_norm_block_init(k, d, cfg.ffn_dim) for k in jax.random.split(k_enc, cfg.enc_layers)],
-        "decoder": [block_init(k, cfg.decoder, d, cfg.ffn_dim) for k in jax.random.split(k_dec, cfg.dec_layers)],
+        "encoder": nn.init_each(lambda k: post_norm_block_init(k, d, cfg.ffn_dim),
+                                jax.random.split(k_enc, cfg.enc_layers)),
+        "decoder": nn.init_each(lambda k: block_init(k, cfg.decoder, d, cfg.ffn_dim),
+                                jax.random.split(k_dec, cfg.dec_layers)),
         "eps_out": final_layer_init(k_out, d, a, zero=cfg.decoder != "adaln_nonzero"),
     }
     if cfg.obs_pos == "learned":  # paper Sec. 3.2: learned positional encodings added to the input tokens

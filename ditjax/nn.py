@@ -38,6 +38,14 @@ def torch_uniform(key, shape, fan_in, dtype=jnp.float32):
 
 # ----------------------------------------------------------------------------------------------- dense
 
+def init_each(init_fn: Callable, keys) -> list:
+    """[init_fn(k) for k in keys], as one vmapped trace: the same values (random draws are elementwise in the
+    key), but one copy of the layer's init in the program instead of len(keys), which is most of what makes
+    `policy.init` slow to compile (12 transformer blocks, one ResNet per camera)."""
+    stacked = jax.vmap(init_fn)(keys)
+    return [jax.tree_util.tree_map(lambda x, i=i: x[i], stacked) for i in range(keys.shape[0])]
+
+
 def dense_init(key, d_in: int, d_out: int, *, bias: bool = True, init: str = "xavier") -> Params:
     """Linear layer params: w [d_in, d_out], b [d_out]. init: xavier | lecun | torch | zeros."""
     kw, kb = jax.random.split(key)

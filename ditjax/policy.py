@@ -268,8 +268,9 @@ def obs_encoder_init(key, cfg: PolicyConfig) -> dict:
     k_tok, k_obs, k_goal, k_proj = jax.random.split(key, 4)
     names = ("shared",) if cfg.share_tokenizer else cfg.cameras
     tok_kwargs = dict(image_size=cfg.image_size, goal_dim=_film_goal_dim(cfg))
-    params = {"tokenizers": {name: vision.tokenizer_init(k, cfg.tokenizer, **tok_kwargs)
-                             for name, k in zip(names, jax.random.split(k_tok, len(names)))}}
+    toks = nn.init_each(lambda k: vision.tokenizer_init(k, cfg.tokenizer, **tok_kwargs),
+                        jax.random.split(k_tok, len(names)))
+    params = {"tokenizers": dict(zip(names, toks))}
     if cfg.proprio_dim:
         params["obs_proc"] = nn.dense_init(k_obs, cfg.proprio_dim, width, init="torch")
     if cfg.goal_dim is not None:

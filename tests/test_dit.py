@@ -165,3 +165,20 @@ def test_bad_network_configs_raise():
         dit.init(jax.random.PRNGKey(0), _cfg(heads=5), N)
     with pytest.raises(ValueError, match="obs_pos"):
         dit.init(jax.random.PRNGKey(0), _cfg(obs_pos="rotary"), N)
+
+
+def test_layers_initialised_in_one_vmapped_trace_equal_one_by_one():
+    # nn.init_each is a compile-time saving only: each layer's params are exactly those of its own key
+    from ditjax import nn, vision
+    keys = jax.random.split(jax.random.PRNGKey(7), 3)
+    for init_fn in (lambda k: dit_decoder.block_init(k, "adaln_nonzero", D, 64),
+                    lambda k: dit_decoder.block_init(k, "cross_attn", D, 64),
+                    lambda k: dit_decoder.post_norm_block_init(k, D, 64),
+                    lambda k: vision.tokenizer_init(k, "resnet18_gn", image_size=(32, 32))):
+        together, alone = nn.init_each(init_fn, keys), [init_fn(k) for k in keys]
+        assert len(together) == 3
+        for a, b in zip(together, alone):
+            assert jax.tree_util.tree_structure(a) == jax.tree_util.tree_structure(b)
+            assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
+    first = dit.init(jax.random.PRNGKey(0), CFG, N)["decoder"]        # the layers still differ from each other
+    assert not np.array_equal(first[0]["self_attn"]["q"]["w"], first[1]["self_attn"]["q"]["w"])
