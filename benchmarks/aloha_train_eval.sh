@@ -64,17 +64,13 @@ if [ -n "$BEST_STEP" ]; then
   echo "evaluation of the best periodic checkpoint took $((SECONDS - t4)) s"
   cp "$RUN/eval_best/report.json" "$OUT/${NAME}_best_report.json"
 fi
-if [ "${CHUNKED:-0}" = 1 ]; then
-  t3=$SECONDS
-  python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-every 10 --ensemble none --videos 0 \
-    --out "$RUN/eval_chunked" 2>&1 | grep -v "it/s\|ep/s" | tail -8
-  echo "chunked evaluation took $((SECONDS - t3)) s"
-  cp "$RUN/eval_chunked/report.json" "$OUT/${NAME}_report_chunked.json"
-fi
-if [ "${ACT_PROTOCOL:-0}" = 1 ]; then
-  t5=$SECONDS
-  python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-every 100 --ensemble none --videos 0 \
-    --out "$RUN/eval_act" 2>&1 | grep -v "it/s\|ep/s" | tail -8
-  echo "evaluation under ACT's protocol took $((SECONDS - t5)) s"
-  cp "$RUN/eval_act/report.json" "$OUT/${NAME}_report_act.json"
-fi
+open_loop_eval() {  # what, every (query every N steps, no ensembling), suffix of the run folder and report
+  local t=$SECONDS
+  python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-every "$2" --ensemble none --videos 0 \
+    --out "$RUN/eval_$3" 2>&1 | grep -v "it/s\|ep/s" | tail -8
+  echo "$1 took $((SECONDS - t)) s"
+  cp "$RUN/eval_$3/report.json" "$OUT/${NAME}_report_$3.json"
+}
+[ "${CHUNKED:-0}" = 1 ] && open_loop_eval "chunked evaluation" 10 chunked
+[ "${ACT_PROTOCOL:-0}" = 1 ] && open_loop_eval "evaluation under ACT's protocol" 100 act
+exit 0
