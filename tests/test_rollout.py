@@ -152,7 +152,7 @@ def test_runs_evaluated_together_share_config_and_instruction_encoder(tiny):
         return ev.LoadedRun(path=Path(f"runs/{encoder}"), cfg=c, params={}, meta={"text_encoder": encoder}, stats={})
     ev.check_same_config([run(cfg, None), run(cfg, "bert")])          # no instructions read: encoders don't matter
     ev.check_same_config([run(lang, "bert"), run(lang, "bert")])
-    with pytest.raises(ev.MismatchError, match="different policy configs \(\['goal_dim'\]\)"):
+    with pytest.raises(ev.MismatchError, match=r"different policy configs \(\['goal_dim'\]\)"):
         ev.check_same_config([run(cfg, None), run(lang, None)])
     with pytest.raises(ev.MismatchError, match="instruction encoder bert and runs/None with hashed"):
         ev.check_same_config([run(lang, None), run(lang, "bert")])
