@@ -70,25 +70,29 @@ def _cache_path() -> str:
     return os.path.join(root, "ditjax", "xla_flags.json")
 
 
-def _probe(flag: str, timeout_s: float = 300.0) -> bool:
-    """Start JAX's backends in a child process with `flag` set (and the caller's other XLA_FLAGS): an unknown
-    flag aborts it."""
-    env = dict(os.environ)
+def _probe(flag: str, timeout_s: float = 300.0) -> tuple[bool, bool]:
+    """Start JAX's backends in a child process with `flag` set (and the caller's other XLA_FLAGS). Returns
+    (accepted, certain): a clean exit accepts the flag, an abort naming it as unknown rejects it; any other
+    failure (a timeout, a GPU busy or out of memory) rejects it for now without being certain. The child
+    takes no GPU memory up front, so it can run beside a process that holds the card."""
+    env = dict(os.environ, XLA_PYTHON_CLIENT_PREALLOCATE="false")
     env["XLA_FLAGS"] = f"{env.get('XLA_FLAGS', '')} {flag}=false".strip()
     try:
         r = subprocess.run([sys.executable, "-c", "import jax; jax.devices(); import jax.numpy as j; j.zeros(1)"],
-                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL, timeout=timeout_s)
+                           env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, timeout=timeout_s)
     except (OSError, subprocess.TimeoutExpired):
-        return False
-    return r.returncode == 0
+        return False, False
+    if r.returncode == 0:
+        return True, True
+    return False, b"Unknown flag" in r.stderr and flag.lstrip("-").encode() in r.stderr
 
 
 @functools.lru_cache(maxsize=None)
 def flag_known(flag: str) -> bool:
     """Whether the installed jaxlib accepts `flag` in XLA_FLAGS: its name is in jaxlib's libraries and a child
-    process started JAX's backends with it. The child's answer is cached per installation (jaxlib and plugin
-    versions, interpreter) in ~/.cache/ditjax/xla_flags.json, so it runs once per machine and environment;
-    a cache that cannot be read or written only costs the child again."""
+    process started JAX's backends with it. A certain answer (see `_probe`) is cached per installation (jaxlib
+    and plugin versions, interpreter) in ~/.cache/ditjax/xla_flags.json, so the child runs once per machine and
+    environment; a cache that cannot be read or written only costs the child again."""
     if not _named_in_jaxlib(flag):
         return False
     path, key = _cache_path(), f"{_installation_key()}|{flag}"
@@ -101,7 +105,10 @@ def flag_known(flag: str) -> bool:
         cache = {}
     if isinstance(cache.get(key), bool):
         return cache[key]
-    cache[key] = ok = _probe(flag)
+    ok, certain = _probe(flag)
+    if not certain:            # not cached: the next process asks again
+        return ok
+    cache[key] = ok
     try:
         os.makedirs(os.path.dirname(path), exist_ok=True)
         tmp = f"{path}.{os.getpid()}.tmp"
