@@ -337,7 +337,6 @@ def _dump_hlo(spec, compiled):
     so the fusion names in the case's kernel profile can be looked up: which tensors each one reads and
     writes."""
     import gzip
-    import os
     root = os.environ.get("SUITE_HLO_DIR")
     if not (root and spec.get("dump_hlo")):
         return

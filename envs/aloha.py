@@ -49,15 +49,13 @@ def act_like_contacts(spec: mujoco.MjSpec, objects) -> int:
     their settings; a new pair with a finger pad gets the pads' settings, the rest the table pairs'. The arm
     links above the wrist still pass through everything (ACT: they collide too). Returns the pairs added."""
     have = {frozenset((p.geomname1, p.geomname2)) for p in spec.pairs}
-    added = 0
+    listed = len(have)
 
     def add(a, b):
-        nonlocal added
         if a == b or frozenset((a, b)) in have:
             return
         have.add(frozenset((a, b)))
         spec.add_pair(geomname1=a, geomname2=b, **(PAD if a.endswith("_pad") or b.endswith("_pad") else SLIDE))
-        added += 1
 
     hands = {arm: gripper_geoms(spec, arm) for arm in ARMS}
     for g in hands["left"] + hands["right"]:
@@ -69,7 +67,7 @@ def act_like_contacts(spec: mujoco.MjSpec, objects) -> int:
         add(obj, "table")
         for g in hands["left"] + hands["right"]:
             add(obj, g)
-    return added
+    return len(have) - listed
 
 
 def gripper_normalize(finger_pos):
