@@ -64,8 +64,10 @@ def _apply_variant(spec):
         nn.group_norm = _group_norm_two_pass
     if spec.get("gn") == "custom_vjp":
         nn.GROUP_NORM_GRADIENT = "custom_vjp"
-    if spec.get("attention"):
-        nn.ATTENTION_IMPLEMENTATION = spec["attention"]
+    if spec.get("attention"):  # "xla", "cudnn" or "auto" (the default)
+        nn.ATTENTION_IMPLEMENTATION = None if spec["attention"] == "xla" else spec["attention"]
+    if spec.get("cudnn_fused_qkv"):  # cuDNN attention on q/k/v sliced out of one fused projection
+        nn.CUDNN_SEPARATE_QKV = False
     if spec.get("fused_layout"):  # the fused decoder's switches, e.g. {"SPLIT_QKV": True, "ROW_TILE": 64}
         from ditjax import fused_decoder
         for name, value in spec["fused_layout"].items():
@@ -481,6 +483,7 @@ def _policy_query_flops(size, preset, model=None):
 def setup_rollout(spec):
     """One or more rollout modes compiled in setup, timed one after another (a full call each, after one warm
     call), so small cases can share a worker."""
+    _apply_variant(spec)  # e.g. attention="cudnn" for the whole program
     progs = [(s, *_rollout_program(s)) for s in spec["modes"]]
     first = spec["modes"][0]
     flops = (_policy_query_flops(first.get("image", 224), first.get("preset", "dit_release"), first.get("model", {}))
@@ -574,6 +577,7 @@ SMOKE = dict(preset="tiny", image=32, batch=2, small_batch=2, small_image=32, la
 
 
 TRITON_ANY = {"XLA_FLAGS": "--xla_gpu_triton_gemm_any=true"}
+CUBLASLT = {"XLA_FLAGS": "--xla_gpu_enable_cublaslt=true"}
 
 
 def cases(groups, ref, task, roll_steps, sc=FULL):
@@ -663,6 +667,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                        vmap_cameras=True, attention="cudnn"),
                    lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan (default)"),
                    lat("lat_bN_bf16_precast", sc["lat_batch"], "bf16", "plan + params cast once", precast=True),
+                   lat("lat_bN_bf16_precast_cudnn", sc["lat_batch"], "bf16", "plan + params cast once + cuDNN "
+                       "attention", precast=True, attention="cudnn"),  # where "auto"'s threshold should sit
                    lat("lat_bN_bf16_precast_fused", sc["lat_batch"], "bf16",
                        "plan + params cast once + fused Pallas blocks and step", precast=True, fused=True)]
         if ref:
@@ -742,9 +748,21 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         second.append(lat(f"roll_query_{n_query}_fused", n_query, "bf16",
                           f"plan + fused Pallas blocks and step, one rollout query of {n_query} worlds", mem=0.3,
                           iters=10, fused=True, profile=3))
-        extras.append(lat(f"roll_query_{n_query}_cudnn", n_query, "bf16",
-                          f"plan + cuDNN attention, one rollout query of {n_query} worlds", mem=0.3, iters=10,
-                          attention="cudnn"))  # A/B of the row above; last, so it runs only if time is left
+        # A/B of the per-layer elementwise kernels (attention "auto" takes cuDNN at this size, with separate
+        # q/k/v projections): XLA's attention (head transposes of q/k/v, an f32 score tensor); cuDNN on q/k/v sliced
+        # from one fused projection; cuBLASLt's flag, which XLA already sets
+        second.append(lat(f"roll_query_{n_query}_xla", n_query, "bf16",
+                          f"plan + XLA attention, one rollout query of {n_query} worlds", mem=0.3, iters=10,
+                          attention="xla", profile=3))
+        second.append(lat(f"roll_query_{n_query}_cudnn_fused_qkv", n_query, "bf16",
+                          f"plan + cuDNN attention on a fused q/k/v projection, one rollout query of {n_query} "
+                          "worlds", mem=0.3, iters=10, attention="cudnn", cudnn_fused_qkv=True, profile=3))
+        second.append(lat(f"roll_query_{n_query}_cublaslt", n_query, "bf16",
+                          f"plan + cuBLASLt epilogues, one rollout query of {n_query} worlds", mem=0.3, iters=10,
+                          env=CUBLASLT, profile=3))
+        for q in (1, 10):  # the whole loop with XLA's attention, beside roll_policy_{n}_q{q} (auto: cuDNN)
+            second.append(C(f"roll_policy_{n_query}_q{q}_xla", me, dict(kind="rollout", attention="xla", modes=[
+                mode(f"physics+render+policy q={q}, XLA attention", n_query, mode="policy", q=q)]), mem=0.3))
         for q in (1, 10):  # the same query rates as the batched rows, so each has a same-rate baseline
             second.append(C("roll_sequential" + ("" if q == 1 else f"_q{q}"), me, dict(
                 kind="sequential", task=task, steps=max(roll_steps, 2 * q), image=img, preset=pre, q=q), mem=0.04))

@@ -285,9 +285,28 @@ def attention_init(key, d: int, *, d_kv: int | None = None, bias: bool = True) -
             "v": dense_init(kv, d_kv, d, bias=bias), "out": dense_init(ko, d, d, bias=bias)}
 
 
-# `implementation` of jax.nn.dot_product_attention on the dropout-free path (None: XLA's; "cudnn": the fused
-# cuDNN kernel, GPU and bf16/f16 only). A process-wide switch, so benchmarks can compare both.
-ATTENTION_IMPLEMENTATION = None
+# `implementation` of jax.nn.dot_product_attention on the dropout-free path: None (XLA's), "cudnn" (the fused
+# cuDNN kernel, GPU and bf16/f16 only) or "auto" (`attention_implementation`). A process-wide switch, so
+# benchmarks can compare them.
+ATTENTION_IMPLEMENTATION = "auto"
+# From this many query rows (batch x tokens) "auto" takes cuDNN. On one H100 (twenty-third session) cuDNN was 4%
+# slower at batch 1 (100 rows a decoder layer) and 17% faster for a 1,024-world rollout query (102,400 rows).
+CUDNN_MIN_ROWS = 16384
+# With cuDNN, q/k/v come from three projections: slicing them out of one fused GEMM's output copies all three
+# (12.6 of 196 ms in that query). False restores the fused projection, for the A/B.
+CUDNN_SEPARATE_QKV = True
+
+
+def attention_implementation(q_shape, dtype, *, mask=None, backend: str | None = None):
+    """What `attention` passes to jax.nn.dot_product_attention for queries of `q_shape` [..., T, H, Dh]."""
+    if ATTENTION_IMPLEMENTATION != "auto":
+        return ATTENTION_IMPLEMENTATION
+    backend = jax.default_backend() if backend is None else backend
+    rows = math.prod(q_shape[:-2])
+    if backend == "gpu" and jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and mask is None \
+            and rows >= CUDNN_MIN_ROWS:
+        return "cudnn"
+    return None
 
 
 def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=None,
@@ -308,16 +327,19 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
     def split(x):  # [..., T, D] -> [..., T, H, Dh]
         return x.reshape(*x.shape[:-1], heads, dh)
 
-    if k_in is q_in and v_in is q_in:  # self-attention: one [D, 3D] projection
+    use_dropout = train and dropout_rate > 0.0
+    fused_call = not use_dropout and q_in.ndim == 3
+    impl = attention_implementation((*q_in.shape[:-1], heads, dh), q_in.dtype, mask=mask) if fused_call else None
+    fuse = not (impl == "cudnn" and CUDNN_SEPARATE_QKV)
+    if k_in is q_in and v_in is q_in and fuse:  # self-attention: one [D, 3D] projection
         q, k, v = dense_fused([params["q"], params["k"], params["v"]], q_in)
-    elif k_in is q_in:                 # positions added to queries and keys only
+    elif k_in is q_in and fuse:                 # positions added to queries and keys only
         (q, k), v = dense_fused([params["q"], params["k"]], q_in), dense(params["v"], v_in)
     else:
         q, k, v = dense(params["q"], q_in), dense(params["k"], k_in), dense(params["v"], v_in)
     q, k, v = split(q), split(k), split(v)
-    use_dropout = train and dropout_rate > 0.0
-    if not use_dropout and q.ndim == 4:
-        out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=ATTENTION_IMPLEMENTATION)
+    if fused_call:
+        out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=impl)
     else:
         # logits accumulated and kept in f32 (a bf16 einsum output would round them, unlike the sampling path)
         logits = jnp.einsum("...thd,...shd->...hts", q, k, preferred_element_type=jnp.float32) / math.sqrt(dh)

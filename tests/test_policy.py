@@ -227,6 +227,49 @@ def test_dense_fused_equals_separate_layers():
         np.testing.assert_allclose(np.asarray(got), np.asarray(ditjax.nn.dense(layer, x)), rtol=1e-6, atol=1e-6)
 
 
+def test_auto_attention_takes_cudnn_only_for_large_half_precision_batches_on_gpu(monkeypatch):
+    pick = ditjax.nn.attention_implementation
+    big = (-(-ditjax.nn.CUDNN_MIN_ROWS // 100), 100, 8, 64)         # [B, T, H, Dh] at the threshold
+    assert pick(big, jnp.bfloat16, backend="gpu") == "cudnn"
+    assert pick(big, jnp.float16, backend="gpu") == "cudnn"
+    assert pick((1, 100, 8, 64), jnp.bfloat16, backend="gpu") is None     # batch 1: XLA's
+    assert pick((big[0] - 1, 100, 8, 64), jnp.bfloat16, backend="gpu") is None
+    assert pick(big, jnp.float32, backend="gpu") is None                   # cuDNN's kernel is half precision
+    assert pick(big, jnp.bfloat16, backend="cpu") is None
+    assert pick(big, jnp.bfloat16, mask=jnp.ones((100, 100), bool), backend="gpu") is None
+    for fixed in (None, "cudnn", "xla"):                                    # a fixed choice is passed through
+        monkeypatch.setattr(ditjax.nn, "ATTENTION_IMPLEMENTATION", fixed)
+        assert pick((1, 100, 8, 64), jnp.float32, backend="cpu") == fixed
+
+
+@pytest.mark.parametrize("qk_only", [False, True])
+def test_attention_with_separate_projections_for_cudnn_equals_the_fused_projection(qk_only, monkeypatch):
+    """On the cuDNN path q, k and v come from three GEMMs rather than slices of one; the result must not change.
+    (No cuDNN on the CPU: the kernel is replaced by XLA's, so this checks which weights feed which input.)"""
+    params = ditjax.nn.attention_init(jax.random.PRNGKey(0), 32)
+    x = jax.random.normal(jax.random.PRNGKey(1), (3, 7, 32))
+    pos = jax.random.normal(jax.random.PRNGKey(2), (7, 32))
+    qk = x + pos if qk_only else x
+    v_in = x if qk_only else None
+    monkeypatch.setattr(ditjax.nn, "ATTENTION_IMPLEMENTATION", None)
+    fused = ditjax.nn.attention(params, qk, qk, v_in, heads=4)
+    seen = []
+    xla_attention = jax.nn.dot_product_attention
+
+    def fake_cudnn(q, k, v, mask=None, implementation=None):
+        seen.append(implementation)
+        return xla_attention(q, k, v, mask=mask)
+    monkeypatch.setattr(jax.nn, "dot_product_attention", fake_cudnn)
+    monkeypatch.setattr(ditjax.nn, "ATTENTION_IMPLEMENTATION", "cudnn")
+    separate = ditjax.nn.attention(params, qk, qk, v_in, heads=4)
+    assert seen == ["cudnn"]
+    np.testing.assert_allclose(np.asarray(separate), np.asarray(fused), rtol=1e-5, atol=1e-5)
+    # and it is the attention of the right inputs: v taken from x, not from x + pos
+    if qk_only:
+        wrong = ditjax.nn.attention(params, qk, heads=4)
+        assert np.abs(np.asarray(wrong) - np.asarray(separate)).max() > 1e-3
+
+
 # ----------------------------------------------------------------------------------------------- presets / sizes
 
 def test_dit_release_has_the_reference_size():

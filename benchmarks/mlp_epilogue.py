@@ -1,0 +1,79 @@
+"""Does XLA fold the MLP's tanh-GELU into the cuBLASLt GEMM on the GPU, and what does it save? (JAX only)
+
+    python benchmarks/mlp_epilogue.py --out DIR [--rows 102400] [--iters 50]
+
+The 1,024-world policy query spends 19 ms of its 236 ms (H100, twenty-third session) in one elementwise kernel per
+decoder layer and DDIM step: the tanh-GELU of the [102400, 2048] MLP hidden, read and written once more after
+its GEMM. XLA's GEMM rewriter can fuse that GELU into a cuBLASLt epilogue, but its pattern wants a bare `tanh`
+and XLA upcasts a bf16 tanh to f32 with converts. This times `dit_release`'s MLP (512 -> 2048 -> 512) at one
+query's rows in a few formulations, and reports per variant whether the compiled program has a GELU epilogue,
+its kernels per call, and its largest difference from the f32 formula. Writes DIR/mlp_epilogue.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import re
+import tempfile
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from common import kernel_profile, markdown_table, time_calls
+from ditjax import nn
+
+D, FFN = 512, 2048
+
+
+def gelu_f32_gemm(p, x):
+    """fc1 accumulated to and returned in f32, GELU in f32 (no converts inside the pattern), then bf16."""
+    h = jnp.dot(x, p["fc1"]["w"], preferred_element_type=jnp.float32) + p["fc1"]["b"].astype(jnp.float32)
+    return nn.dense(p["fc2"], nn.gelu_tanh(h).astype(x.dtype))
+
+
+def gelu_sigmoid(p, x):
+    """The same function as 0.5 x (1 + tanh u) = x sigmoid(2u), in bf16."""
+    h = nn.dense(p["fc1"], x)
+    u = 1.5957691216057308 * (h + 0.044715 * h * h * h)
+    return nn.dense(p["fc2"], h * jax.nn.sigmoid(u))
+
+
+VARIANTS = {"bf16 (ditjax)": lambda p, x: nn.mlp(p, x), "f32 GEMM output": gelu_f32_gemm,
+            "sigmoid form": gelu_sigmoid}
+
+
+def main():
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--out", type=Path, required=True)
+    ap.add_argument("--rows", type=int, default=102400, help="tokens: 1,024 worlds x 100 actions by default")
+    ap.add_argument("--iters", type=int, default=50)
+    a = ap.parse_args()
+    a.out.mkdir(parents=True, exist_ok=True)
+    p32 = nn.mlp_init(jax.random.key(0), D, FFN)
+    p = nn.cast_tree(p32, jnp.bfloat16)
+    x32 = jax.random.normal(jax.random.key(1), (a.rows, D))
+    x = x32.astype(jnp.bfloat16)
+    ref = np.asarray(jax.jit(nn.mlp)(p32, x32))
+    rows = []
+    for name, fn in VARIANTS.items():
+        f = jax.jit(fn)
+        text = f.lower(p, x).compile().as_text()
+        epilogues = sorted(set(re.findall(r'"epilogue":"(\w+)"', text)))
+        out = np.asarray(f(p, x), np.float32)
+        t = time_calls(lambda: f(p, x), a.iters, warmup=5, sync=lambda o: o.block_until_ready())
+        prof = kernel_profile(lambda: f(p, x), 10, tempfile.mkdtemp(prefix="mlp_epilogue_"))
+        rows.append({"variant": name, "p50_ms": float(np.median(t)) * 1e3, "kernels": prof["kernels_per_call"],
+                     "busy_ms": prof["busy_ms"], "epilogues": " ".join(epilogues) or "none",
+                     "max_abs_diff": float(np.abs(out - ref).max()), "max_abs": float(np.abs(ref).max())})
+        print(rows[-1], flush=True)
+    (a.out / "mlp_epilogue.md").write_text(
+        f"{jax.devices()[0].device_kind}: dit_release MLP {D} -> {FFN} -> {D}, {a.rows} rows, bf16\n\n"
+        + markdown_table(rows, [("variant", "variant"), ("p50_ms", "p50 ms"), ("busy_ms", "GPU busy ms"),
+                                ("kernels", "kernels/call"), ("epilogues", "cuBLASLt epilogues"),
+                                ("max_abs_diff", "max abs diff vs f32"), ("max_abs", "max abs output")]) + "\n")
+
+
+if __name__ == "__main__":
+    main()
