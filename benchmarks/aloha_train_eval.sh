@@ -12,7 +12,9 @@
 #   evaluation, the best one, RUN/best, is evaluated too, into ${NAME}_best_report.json);
 #   DEVICE_DATA (1: the decoded dataset is copied to the GPU once and batches are gathered there, train.py
 #   --device-data; 0 streams them); SAVE_EVERY (5000: each save copies the 1.3 GB state to the host while the
-#   loop waits; the end of the run always saves); GENERATE_ONLY=1 stops after the demonstrations.
+#   loop waits; the end of the run always saves); GENERATE_ONLY=1 stops after the demonstrations; TRAIN_ONLY=1
+#   stops after training and EVAL_ONLY=1 evaluates the run already in /tmp (a run split over two device calls
+#   on one warm machine, when all of it would not fit in one).
 # The demonstrations (always seed 0) are generated once per task and reused by later runs.
 # Writes the training output (with its startup timings), metrics, loss curve, evaluation report and a video into $OUT.
 set -uo pipefail
@@ -29,7 +31,9 @@ CAMS="cam_high cam_left_wrist cam_right_wrist"
 SUFFIX=$([ "$SEED" = 0 ] || echo "_s$SEED")
 DATA=/tmp/data_${TASK}_$SIZE RUN=/tmp/run_$TASK$SUFFIX NAME=$TASK$SUFFIX
 t0=$SECONDS
-if [ "$(ls "$DATA"/episode_*.mcap 2>/dev/null | wc -l)" -ge "$DEMOS" ]; then
+if [ "${EVAL_ONLY:-0}" = 1 ]; then
+  [ -f "$RUN/metrics.jsonl" ] || { echo "EVAL_ONLY: no trained run in $RUN"; exit 1; }
+elif [ "$(ls "$DATA"/episode_*.mcap 2>/dev/null | wc -l)" -ge "$DEMOS" ]; then
   echo "reusing the demonstrations in $DATA"
 else
   python -m envs.generate --task "$TASK" --episodes "$DEMOS" --out "$DATA" --cameras $CAMS --image-size "$SIZE" "$SIZE" \
@@ -38,12 +42,15 @@ else
 fi
 [ "${GENERATE_ONLY:-0}" = 1 ] && exit 0
 t1=$SECONDS
+if [ "${EVAL_ONLY:-0}" != 1 ]; then
 python train.py --data "$DATA" --preset "$PRESET" --steps "$STEPS" --batch-size "$BATCH" --bf16 --ema "$EMA" --out "$RUN" \
   --seed "$SEED" --overwrite --set warmup_steps=200 --log-every 100 --save-every "${SAVE_EVERY:-5000}" --no-progress \
   --max-minutes "$MAXMIN" $([ "${DEVICE_DATA:-1}" = 1 ] && echo --device-data) ${TRAIN_EXTRA:-} 2>&1 \
   | tee "$OUT/${NAME}_train.txt" | tail -6
 echo "training took $((SECONDS - t1)) s"
 cp "$RUN/metrics.jsonl" "$OUT/${NAME}_metrics.jsonl"; cp "$RUN/loss_curve.png" "$OUT/${NAME}_loss.png" 2>/dev/null
+fi
+[ "${TRAIN_ONLY:-0}" = 1 ] && exit 0
 t2=$SECONDS
 python evaluate.py --checkpoint "$RUN" --episodes "$EPISODES" --seed 0 --query-every "$QUERY" --ensemble-m "$ENSEMBLE_M" --videos 1 --out "$RUN/eval" \
   2>&1 | grep -v "it/s\|ep/s" | tail -8

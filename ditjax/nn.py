@@ -289,9 +289,10 @@ def attention_init(key, d: int, *, d_kv: int | None = None, bias: bool = True) -
 # cuDNN kernel, GPU and bf16/f16 only) or "auto" (`attention_implementation`). A process-wide switch, so
 # benchmarks can compare them.
 ATTENTION_IMPLEMENTATION = "auto"
-# From this many query rows (batch x tokens) "auto" takes cuDNN. On one H100 (twenty-third session) cuDNN was 4%
-# slower at batch 1 (100 rows a decoder layer) and 17% faster for a 1,024-world rollout query (102,400 rows).
-CUDNN_MIN_ROWS = 16384
+# From this many query rows (batch x tokens) "auto" takes cuDNN: the smallest batch where it was measured faster.
+# dit_release's policy call: at batch 1 (100 rows a decoder layer) 4% slower (H100, fourth session); at batch 64
+# (6,400 rows) 7% faster and for a 1,024-world rollout query 18% faster (H200, twenty-third session).
+CUDNN_MIN_ROWS = 6400
 # With cuDNN, q/k/v come from three projections: slicing them out of one fused GEMM's output copies all three
 # (12.6 of 196 ms in that query). False restores the fused projection, for the A/B.
 CUDNN_SEPARATE_QKV = True
