@@ -140,3 +140,18 @@ def test_suite_dumps_the_optimised_hlo_only_for_cases_that_ask(tmp_path, monkeyp
         assert f.read() == Compiled().as_text()
     names = [c.name for c in suite.cases(["rollout"], None, "aloha_transfer_cube", 20) if c.spec.get("dump_hlo")]
     assert names == ["roll_query_1024"]
+
+
+def test_suite_attention_variants_set_the_process_switches(monkeypatch):
+    import suite
+    from ditjax import nn
+    monkeypatch.setattr(nn, "ATTENTION_IMPLEMENTATION", "auto")
+    monkeypatch.setattr(nn, "CUDNN_SEPARATE_QKV", True)
+    suite._apply_variant({"attention": "xla"})                  # XLA's attention is None to jax
+    assert nn.ATTENTION_IMPLEMENTATION is None and nn.CUDNN_SEPARATE_QKV
+    suite._apply_variant({"attention": "cudnn", "cudnn_fused_qkv": True})
+    assert nn.ATTENTION_IMPLEMENTATION == "cudnn" and not nn.CUDNN_SEPARATE_QKV
+    names = {c.name: c.spec for c in suite.cases(["rollout"], None, "aloha_transfer_cube", 20)}
+    assert names["roll_query_1024_xla"]["attention"] == "xla"
+    assert "attention" not in names["roll_query_1024"]         # the default ("auto") is the main row
+    assert names["roll_policy_1024_q1_xla"]["attention"] == "xla"
