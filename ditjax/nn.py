@@ -11,6 +11,7 @@ from __future__ import annotations
 import functools
 import itertools
 import math
+import warnings
 from typing import Callable
 
 import jax
@@ -286,7 +287,7 @@ def attention_init(key, d: int, *, d_kv: int | None = None, bias: bool = True) -
 
 
 # `implementation` of jax.nn.dot_product_attention on the dropout-free path: None (XLA's), "cudnn" (the fused
-# cuDNN kernel, GPU and bf16/f16 only) or "auto" (`attention_implementation`). A process-wide switch, so
+# cuDNN kernel, CUDA GPUs and bf16/f16 only) or "auto" (`attention_implementation`). A process-wide switch, so
 # benchmarks can compare them.
 ATTENTION_IMPLEMENTATION = "auto"
 # From this many query rows (batch x tokens) "auto" takes cuDNN: the smallest batch where it was measured faster.
@@ -298,16 +299,30 @@ CUDNN_MIN_ROWS = 6400
 CUDNN_SEPARATE_QKV = True
 
 
-def attention_implementation(q_shape, dtype, *, mask=None, backend: str | None = None):
-    """What `attention` passes to jax.nn.dot_product_attention for queries of `q_shape` [..., T, H, Dh]."""
+@functools.lru_cache(maxsize=None)
+def cudnn_attention_available() -> bool:
+    """Whether the default device is a CUDA GPU of compute capability 8.0 or later, where cuDNN's fused attention
+    runs (read as jax's own cuDNN check reads it; ROCm and older cards answer False)."""
+    dev = jax.devices()[0]
+    if dev.platform != "gpu":
+        return False
+    try:
+        return "cuda" in dev.client.platform_version.lower() and int(str(dev.compute_capability).split(".")[0]) >= 8
+    except (AttributeError, ValueError) as e:
+        warnings.warn(f"could not read the GPU's platform or compute capability ({e}); attention stays on XLA's "
+                      "kernel (ditjax.nn.ATTENTION_IMPLEMENTATION = 'cudnn' forces cuDNN's)")
+        return False
+
+
+def attention_implementation(q_shape, dtype, *, mask=None, cudnn_ok: bool | None = None):
+    """What `attention` passes to jax.nn.dot_product_attention for queries of `q_shape` [..., T, H, Dh].
+    cudnn_ok: whether cuDNN's kernel can run here (default: `cudnn_attention_available()`)."""
     if ATTENTION_IMPLEMENTATION != "auto":
         return ATTENTION_IMPLEMENTATION
-    backend = jax.default_backend() if backend is None else backend
-    rows = math.prod(q_shape[:-2])
-    if backend == "gpu" and jnp.dtype(dtype) in (jnp.bfloat16, jnp.float16) and mask is None \
-            and rows >= CUDNN_MIN_ROWS:
-        return "cudnn"
-    return None
+    if jnp.dtype(dtype) not in (jnp.bfloat16, jnp.float16) or mask is not None \
+            or math.prod(q_shape[:-2]) < CUDNN_MIN_ROWS:
+        return None
+    return "cudnn" if (cudnn_attention_available() if cudnn_ok is None else cudnn_ok) else None
 
 
 def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=None,

@@ -227,19 +227,45 @@ def test_dense_fused_equals_separate_layers():
         np.testing.assert_allclose(np.asarray(got), np.asarray(ditjax.nn.dense(layer, x)), rtol=1e-6, atol=1e-6)
 
 
-def test_auto_attention_takes_cudnn_only_for_large_half_precision_batches_on_gpu(monkeypatch):
+def test_auto_attention_takes_cudnn_only_for_large_half_precision_batches_where_it_runs(monkeypatch):
     pick = ditjax.nn.attention_implementation
     big = (-(-ditjax.nn.CUDNN_MIN_ROWS // 100), 100, 8, 64)         # [B, T, H, Dh] at the threshold
-    assert pick(big, jnp.bfloat16, backend="gpu") == "cudnn"
-    assert pick(big, jnp.float16, backend="gpu") == "cudnn"
-    assert pick((1, 100, 8, 64), jnp.bfloat16, backend="gpu") is None     # batch 1: XLA's
-    assert pick((big[0] - 1, 100, 8, 64), jnp.bfloat16, backend="gpu") is None
-    assert pick(big, jnp.float32, backend="gpu") is None                   # cuDNN's kernel is half precision
-    assert pick(big, jnp.bfloat16, backend="cpu") is None
-    assert pick(big, jnp.bfloat16, mask=jnp.ones((100, 100), bool), backend="gpu") is None
+    assert pick(big, jnp.bfloat16, cudnn_ok=True) == "cudnn"
+    assert pick(big, jnp.float16, cudnn_ok=True) == "cudnn"
+    assert pick((1, 100, 8, 64), jnp.bfloat16, cudnn_ok=True) is None     # batch 1: XLA's
+    assert pick((big[0] - 1, 100, 8, 64), jnp.bfloat16, cudnn_ok=True) is None
+    assert pick(big, jnp.float32, cudnn_ok=True) is None                   # cuDNN's kernel is half precision
+    assert pick(big, jnp.bfloat16, cudnn_ok=False) is None                # a CPU, ROCm or a pre-Ampere card
+    if jax.devices()[0].platform == "cpu":                                  # the default asks the device
+        assert not ditjax.nn.cudnn_attention_available()
+        assert pick(big, jnp.bfloat16) is None
+    assert pick(big, jnp.bfloat16, mask=jnp.ones((100, 100), bool), cudnn_ok=True) is None
     for fixed in (None, "cudnn", "xla"):                                    # a fixed choice is passed through
         monkeypatch.setattr(ditjax.nn, "ATTENTION_IMPLEMENTATION", fixed)
-        assert pick((1, 100, 8, 64), jnp.float32, backend="cpu") == fixed
+        assert pick((1, 100, 8, 64), jnp.float32, cudnn_ok=False) == fixed
+
+
+@pytest.mark.parametrize("version, capability, expected", [
+    ("cuda 12080", "9.0", True), ("cuda 12080", "8.0", True), ("cuda 12080", "7.5", False),
+    ("rocm 60300", "9.0", False), ("cuda 12080", None, False)])
+def test_cudnn_attention_needs_a_cuda_gpu_of_ampere_or_later(version, capability, expected, monkeypatch):
+    class Client:
+        platform_version = version
+
+    class Device:
+        platform, client = "gpu", Client()
+    if capability is not None:
+        Device.compute_capability = capability
+    monkeypatch.setattr(jax, "devices", lambda *a: [Device()])
+    ditjax.nn.cudnn_attention_available.cache_clear()
+    try:
+        if capability is None:                      # a GPU that cannot say: XLA's kernel, with a warning
+            with pytest.warns(UserWarning, match="attention stays on XLA"):
+                assert ditjax.nn.cudnn_attention_available() is False
+        else:
+            assert ditjax.nn.cudnn_attention_available() is expected
+    finally:
+        ditjax.nn.cudnn_attention_available.cache_clear()
 
 
 @pytest.mark.parametrize("qk_only", [False, True])
