@@ -361,8 +361,8 @@ def setup_latency_ours(spec):
     params = jax.jit(policy.init)(jax.random.PRNGKey(0))
     if spec.get("precast"):  # bf16 copies made once, as a deployed policy (and ditjax.rollout) would hold them
         params = jax.jit(lambda p: ditjax.policy.inference_params(cfg, p))(params)
-    if spec.get("fused"):  # open adaLN-Zero's zero gates, so the check below compares blocks that do something
-        params = jax.jit(_perturbed)(params)
+    if spec.get("fused") or spec.get("check_attention"):  # open adaLN-Zero's zero gates, so the checks below
+        params = jax.jit(_perturbed)(params)                # compare blocks that do something
     a = cfg.action_dim
     stats = NormStats(mean=jnp.zeros(a), std=jnp.ones(a), min=-2 * jnp.ones(a), max=2 * jnp.ones(a))
     rng = np.random.default_rng(0)
@@ -384,6 +384,16 @@ def setup_latency_ours(spec):
         ours = np.asarray(fn(params, obs, key), np.float32)
         xla = np.asarray(jax.jit(lambda p, o, k: sample(p, o, k, fused=False))(params, obs, key), np.float32)
         check = {"max_abs_diff_vs_xla": float(np.abs(ours - xla).max()), "max_abs_xla": float(np.abs(xla).max())}
+    if spec.get("check_attention"):  # this program's attention against XLA's, same inputs and noise, on this card
+        from ditjax import nn
+        ours = np.asarray(fn(params, obs, key), np.float32)
+        chosen, nn.ATTENTION_IMPLEMENTATION = nn.ATTENTION_IMPLEMENTATION, None  # read when tracing
+        try:
+            xla = np.asarray(jax.jit(lambda p, o, k: sample(p, o, k))(params, obs, key), np.float32)
+        finally:
+            nn.ATTENTION_IMPLEMENTATION = chosen
+        check = {"max_abs_diff_vs_xla": float(np.abs(ours - xla).max()), "max_abs_xla": float(np.abs(xla).max()),
+                 "mean_abs_diff_vs_xla": float(np.abs(ours - xla).mean())}  # the max may sit at a clipped action
 
     def timed():
         t = time_calls(lambda: fn(params, obs, key), spec.get("iters", 100), warmup=5, sync=_ready)
@@ -669,6 +679,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                    lat("lat_bN_bf16_precast", sc["lat_batch"], "bf16", "plan + params cast once", precast=True),
                    lat("lat_bN_bf16_precast_cudnn", sc["lat_batch"], "bf16", "plan + params cast once + cuDNN "
                        "attention", precast=True, attention="cudnn"),  # where "auto"'s threshold should sit
+                   lat("lat_bN_bf16_attention_check", sc["lat_batch"], "bf16", "plan + params cast once + cuDNN "
+                       "attention, against XLA's (open gates)", precast=True, attention="cudnn",
+                       check_attention=True, iters=20),
                    lat("lat_bN_bf16_precast_fused", sc["lat_batch"], "bf16",
                        "plan + params cast once + fused Pallas blocks and step", precast=True, fused=True)]
         if ref:
@@ -757,6 +770,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         second.append(lat(f"roll_query_{n_query}_cudnn_fused_qkv", n_query, "bf16",
                           f"plan + cuDNN attention on a fused q/k/v projection, one rollout query of {n_query} "
                           "worlds", mem=0.3, iters=10, attention="cudnn", cudnn_fused_qkv=True, profile=3))
+        second.append(lat(f"roll_query_{n_query}_attention_check", n_query, "bf16",
+                          f"plan (default), open gates, actions against XLA's attention, {n_query} worlds", mem=0.3,
+                          iters=5, check_attention=True))
         second.append(lat(f"roll_query_{n_query}_cublaslt", n_query, "bf16",
                           f"plan + cuBLASLt epilogues, one rollout query of {n_query} worlds", mem=0.3, iters=10,
                           env=CUBLASLT, profile=3))
@@ -802,7 +818,8 @@ def write_tables(results, out: Path):
     (out / "latency.md").write_text(markdown_table(lat, [
         ("impl", "impl"), ("variant", "variant"), ("batch", "batch"), ("dtype", "precision"), ("p50_ms", "p50 ms"),
         ("p99_ms", "p99 ms"), ("gflop", "GFLOP/call"), ("x_ref_best", "x ref best"),
-        ("max_abs_diff_vs_xla", "max abs diff, fused vs XLA decoder"), ("max_abs_xla", "max abs action")]) + "\n")
+        ("max_abs_diff_vs_xla", "max abs diff vs the XLA decoder (fused) or attention (check)"),
+        ("mean_abs_diff_vs_xla", "mean abs diff"), ("max_abs_xla", "max abs action")]) + "\n")
     roll = [dict(x) for r in results for x in r.get("rows", []) if "steps_s" in x]
     qflop = next((r["query_gflop"] for r in results if r.get("query_gflop")), None)
     # each policy row against the sequential loop at its own query rate; physics rows against q = 1

@@ -155,3 +155,18 @@ def test_suite_attention_variants_set_the_process_switches(monkeypatch):
     assert names["roll_query_1024_xla"]["attention"] == "xla"
     assert "attention" not in names["roll_query_1024"]         # the default ("auto") is the main row
     assert names["roll_policy_1024_q1_xla"]["attention"] == "xla"
+
+
+def test_latency_case_checks_its_attention_against_xlas_and_restores_the_switch(monkeypatch):
+    """On the GPU the check compares cuDNN's attention ("auto" at rollout batches) with XLA's on the same inputs. On
+    the CPU "auto" is XLA's, so the same mechanism must give identical actions, with the decoder's gates opened so
+    that attention matters."""
+    import suite
+    from ditjax import nn
+    monkeypatch.setattr(nn, "ATTENTION_IMPLEMENTATION", "auto")
+    timed = suite.setup_latency_ours(dict(kind="latency_ours", preset="tiny", image=32, batch=2, dtype="bf16",
+                                          variant="check", check_attention=True, iters=2, precast=True))
+    assert nn.ATTENTION_IMPLEMENTATION == "auto"            # set back after the XLA reference was traced
+    row = timed()
+    assert row["max_abs_diff_vs_xla"] == 0.0 and row["mean_abs_diff_vs_xla"] == 0.0
+    assert row["max_abs_xla"] > 0.1                         # open gates: the actions are not the zero of init
