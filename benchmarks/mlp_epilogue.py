@@ -40,7 +40,7 @@ def gelu_sigmoid(p, x):
     return nn.dense(p["fc2"], h * jax.nn.sigmoid(u))
 
 
-VARIANTS = {"bf16 (ditjax)": lambda p, x: nn.mlp(p, x), "f32 GEMM output": gelu_f32_gemm,
+VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm,
             "sigmoid form": gelu_sigmoid}
 
 

@@ -347,6 +347,20 @@ def _dump_hlo(spec, compiled):
         f.write(compiled.as_text())
 
 
+def _with_xla_attention(fn):
+    """`fn` called with `nn.ATTENTION_IMPLEMENTATION` at XLA's (None) and set back after: the switch is read when
+    a jitted `fn` traces, on its first call."""
+    from ditjax import nn
+
+    def call(*args):
+        chosen, nn.ATTENTION_IMPLEMENTATION = nn.ATTENTION_IMPLEMENTATION, None
+        try:
+            return fn(*args)
+        finally:
+            nn.ATTENTION_IMPLEMENTATION = chosen
+    return call
+
+
 def setup_latency_ours(spec):
     _apply_variant(spec)
     import jax
@@ -378,20 +392,16 @@ def setup_latency_ours(spec):
     flops = model_flops(lambda: lambda p, o, k: sample(p, o, k, fused=False), params, obs, key)
     fn = jax.jit(sample).lower(params, obs, key).compile()
     _dump_hlo(spec, fn)
-    check = {}
-    if spec.get("fused") and batch <= 64:  # the Pallas kernels against the XLA decoder, same inputs, on this card
+    reference = None  # the same call through XLA's path, for an agreement check on this card
+    if spec.get("fused") and batch <= 64:  # the Pallas kernels against the XLA decoder, same inputs
         # (not at rollout batches: a second program of that size would double the case's compile time)
-        ours = np.asarray(fn(params, obs, key), np.float32)
-        xla = np.asarray(jax.jit(lambda p, o, k: sample(p, o, k, fused=False))(params, obs, key), np.float32)
-        check = {"max_abs_diff_vs_xla": float(np.abs(ours - xla).max()), "max_abs_xla": float(np.abs(xla).max())}
-    if spec.get("check_attention"):  # this program's attention against XLA's, same inputs and noise, on this card
-        from ditjax import nn
-        ours = np.asarray(fn(params, obs, key), np.float32)
-        chosen, nn.ATTENTION_IMPLEMENTATION = nn.ATTENTION_IMPLEMENTATION, None  # read when tracing
-        try:
-            xla = np.asarray(jax.jit(lambda p, o, k: sample(p, o, k))(params, obs, key), np.float32)
-        finally:
-            nn.ATTENTION_IMPLEMENTATION = chosen
+        reference = jax.jit(lambda p, o, k: sample(p, o, k, fused=False))
+    if spec.get("check_attention"):  # this program's attention against XLA's, same inputs and noise
+        # a fresh function, so it is traced anew (with the switch at XLA's), not served from the trace above
+        reference = _with_xla_attention(jax.jit(lambda p, o, k: sample(p, o, k)))
+    check = {}
+    if reference is not None:
+        ours, xla = np.asarray(fn(params, obs, key), np.float32), np.asarray(reference(params, obs, key), np.float32)
         check = {"max_abs_diff_vs_xla": float(np.abs(ours - xla).max()), "max_abs_xla": float(np.abs(xla).max()),
                  "mean_abs_diff_vs_xla": float(np.abs(ours - xla).mean())}  # the max may sit at a clipped action
 
