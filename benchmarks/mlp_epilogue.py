@@ -8,6 +8,10 @@ its GEMM. XLA's GEMM rewriter can fuse that GELU into a cuBLASLt epilogue, but i
 and XLA upcasts a bf16 tanh to f32 with converts. This times `dit_release`'s MLP (512 -> 2048 -> 512) at one
 query's rows in a few formulations, and reports per variant whether the compiled program has a GELU epilogue,
 its kernels per call, and its largest difference from the f32 formula. Writes DIR/mlp_epilogue.md.
+
+The `pallas ...` variants compute fc1 and the GELU in one Pallas (Triton) kernel, so the [rows, 2048] hidden is
+written once, already activated, and fc2 stays XLA's GEMM. Each is one tile shape (rows x columns x K step,
+warps, pipeline stages). Off a GPU they run in Pallas' interpreter (`--interpret`, for a check only).
 """
 
 from __future__ import annotations
@@ -16,6 +20,8 @@ import argparse
 import re
 import tempfile
 from pathlib import Path
+
+import functools
 
 import jax
 import jax.numpy as jnp
@@ -40,8 +46,46 @@ def gelu_sigmoid(p, x):
     return nn.dense(p["fc2"], h * jax.nn.sigmoid(u))
 
 
+def _fc1_gelu_kernel(x_ref, w_ref, b_ref, o_ref, *, bk):
+    """One (rows, columns) tile of gelu(x @ w + b): K in steps of bk, accumulated in f32, GELU in f32."""
+    from jax.experimental import pallas as pl
+
+    def step(i, acc):
+        ks = pl.ds(i * bk, bk)
+        return acc + jnp.dot(x_ref[:, ks], w_ref[ks, :], preferred_element_type=jnp.float32)
+    acc = jax.lax.fori_loop(0, x_ref.shape[1] // bk, step, jnp.zeros(o_ref.shape, jnp.float32))
+    o_ref[...] = nn.gelu_tanh(acc + b_ref[...].astype(jnp.float32)[None]).astype(o_ref.dtype)
+
+
+def fc1_gelu_pallas(x, w, b, *, bm=128, bn=128, bk=64, warps=4, stages=3, interpret=False):
+    """gelu(x @ w + b) for x [M, K], w [K, N], b [N] as one Pallas kernel over (M/bm, N/bn) tiles."""
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plgpu
+    (m, k), n = x.shape, w.shape[1]
+    if m % bm or n % bn or k % bk:
+        raise ValueError(f"fc1_gelu_pallas: shape {(m, k, n)} is not a multiple of the tile {(bm, bk, bn)}")
+    return pl.pallas_call(
+        functools.partial(_fc1_gelu_kernel, bk=bk), out_shape=jax.ShapeDtypeStruct((m, n), x.dtype),
+        grid=(m // bm, n // bn),
+        in_specs=[pl.BlockSpec((bm, k), lambda i, j: (i, 0)), pl.BlockSpec((k, bn), lambda i, j: (0, j)),
+                  pl.BlockSpec((bn,), lambda i, j: (j,))],
+        out_specs=pl.BlockSpec((bm, bn), lambda i, j: (i, j)),
+        compiler_params=plgpu.CompilerParams(num_warps=warps, num_stages=stages), interpret=interpret)(x, w, b)
+
+
+def mlp_pallas_fc1(p, x, *, interpret=False, **tile):
+    """nn.mlp with fc1 + GELU in one Pallas kernel (rows flattened), fc2 XLA's GEMM."""
+    h = fc1_gelu_pallas(x.reshape(-1, x.shape[-1]), p["fc1"]["w"], p["fc1"]["b"], interpret=interpret, **tile)
+    return nn.dense(p["fc2"], h.reshape(*x.shape[:-1], h.shape[-1]))
+
+
+# (rows, columns, K step, warps, stages): Hopper's wgmma wants 64-row multiples and 4-warp groups
+TILES = [(128, 128, 64, 4, 3), (128, 256, 64, 8, 3), (128, 128, 128, 8, 2), (64, 256, 64, 4, 3)]
+
 VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm,
-            "sigmoid form": gelu_sigmoid}
+            "sigmoid form": gelu_sigmoid,
+            **{f"pallas fc1+GELU {bm}x{bn}x{bk} w{w} s{st}": functools.partial(
+                mlp_pallas_fc1, bm=bm, bn=bn, bk=bk, warps=w, stages=st) for bm, bn, bk, w, st in TILES}}
 
 
 def main():
@@ -49,6 +93,7 @@ def main():
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--rows", type=int, default=102400, help="tokens: 1,024 worlds x 100 actions by default")
     ap.add_argument("--iters", type=int, default=50)
+    ap.add_argument("--interpret", action="store_true", help="Pallas variants in the interpreter (no GPU)")
     a = ap.parse_args()
     a.out.mkdir(parents=True, exist_ok=True)
     p32 = nn.mlp_init(jax.random.key(0), D, FFN)
@@ -58,8 +103,15 @@ def main():
     ref = np.asarray(jax.jit(nn.mlp)(p32, x32))
     rows = []
     for name, fn in VARIANTS.items():
+        if a.interpret and name.startswith("pallas"):
+            fn = functools.partial(fn, interpret=True)
         f = jax.jit(fn)
-        text = f.lower(p, x).compile().as_text()
+        try:
+            text = f.lower(p, x).compile().as_text()
+        except Exception as e:  # a tile that does not fit (shared memory, registers) is a row, not a crash
+            rows.append({"variant": name, "epilogues": f"failed: {type(e).__name__}: {str(e)[:120]}"})
+            print(rows[-1], flush=True)
+            continue
         epilogues = sorted(set(re.findall(r'"epilogue":"(\w+)"', text)))
         out = np.asarray(f(p, x), np.float32)
         t = time_calls(lambda: f(p, x), a.iters, warmup=5, sync=lambda o: o.block_until_ready())

@@ -68,6 +68,10 @@ def _apply_variant(spec):
         nn.ATTENTION_IMPLEMENTATION = None if spec["attention"] == "xla" else spec["attention"]
     if spec.get("cudnn_fused_qkv"):  # cuDNN attention on q/k/v sliced out of one fused projection
         nn.CUDNN_SEPARATE_QKV = False
+    if spec.get("gelu"):  # "sigmoid": the tanh-GELU as x * sigmoid(2u)
+        nn.GELU_TANH_FORM = spec["gelu"]
+    if spec.get("ffn") == "pallas_fc1":  # inference FFNs with fc1 + GELU as one Pallas kernel (mlp_epilogue.py)
+        _use_pallas_fc1()
     if spec.get("fused_layout"):  # the fused decoder's switches, e.g. {"SPLIT_QKV": True, "ROW_TILE": 64}
         from ditjax import fused_decoder
         for name, value in spec["fused_layout"].items():
@@ -93,6 +97,30 @@ def _apply_variant(spec):
     if spec.get("pool") == "interior_pad_backward":  # the hand-written backward as first built (sixth session)
         from ditjax import vision
         vision.POOL_BACKWARD = "interior_pad"
+
+
+PALLAS_FC1_TILE = dict(bm=128, bn=256, bk=64, warps=8, stages=3)
+
+
+def _use_pallas_fc1():
+    """dit_decoder.ffn without dropout: linear1 + GELU in mlp_epilogue's Pallas kernel where the rows divide
+    and widths divide into its tiles, linear2 XLA's GEMM; anything else (training, other shapes) the original."""
+    import jax
+    from mlp_epilogue import fc1_gelu_pallas
+    from ditjax import dit_decoder, nn
+    original = dit_decoder.ffn
+    interpret = jax.default_backend() != "gpu"  # Pallas' interpreter off the GPU (the CPU test)
+
+    def ffn(params, x, *, rate, keys, train):
+        rows = int(np.prod(x.shape[:-1]))
+        w, b = params["linear1"]["w"], params["linear1"]["b"]
+        t = PALLAS_FC1_TILE
+        if (train and rate) or rows % t["bm"] or w.shape[0] % t["bk"] or w.shape[1] % t["bn"]:
+            return original(params, x, rate=rate, keys=keys, train=train)
+        h = fc1_gelu_pallas(x.reshape(rows, x.shape[-1]), w.astype(x.dtype), b.astype(x.dtype), interpret=interpret,
+                            **PALLAS_FC1_TILE)
+        return nn.dense(params["linear2"], h.reshape(*x.shape[:-1], w.shape[1]))
+    dit_decoder.ffn = ffn
 
 
 def _maybe_profile(spec, fn, result):
@@ -783,6 +811,12 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         second.append(lat(f"roll_query_{n_query}_attention_check", n_query, "bf16",
                           f"plan (default), open gates, actions against XLA's attention, {n_query} worlds", mem=0.3,
                           iters=5, check_attention=True))
+        second.append(lat(f"roll_query_{n_query}_gelu_sigmoid", n_query, "bf16",
+                          f"plan + GELU as x sigmoid(2u), one rollout query of {n_query} worlds", mem=0.3, iters=10,
+                          gelu="sigmoid", profile=3))
+        second.append(lat(f"roll_query_{n_query}_pallas_fc1", n_query, "bf16",
+                          f"plan + fc1 and GELU in one Pallas kernel, one rollout query of {n_query} worlds",
+                          mem=0.3, iters=10, ffn="pallas_fc1", profile=3))
         second.append(lat(f"roll_query_{n_query}_cublaslt", n_query, "bf16",
                           f"plan + cuBLASLt epilogues, one rollout query of {n_query} worlds", mem=0.3, iters=10,
                           env=CUBLASLT, profile=3))

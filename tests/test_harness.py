@@ -170,3 +170,36 @@ def test_latency_case_checks_its_attention_against_xlas_and_restores_the_switch(
     row = timed()
     assert row["max_abs_diff_vs_xla"] == 0.0 and row["mean_abs_diff_vs_xla"] == 0.0
     assert row["max_abs_xla"] > 0.1                         # open gates: the actions are not the zero of init
+
+
+
+def test_suite_gelu_and_pallas_fc1_variants_compute_the_same_ffn(monkeypatch):
+    """The query's two GELU variants change how the decoder's FFN is computed, not what: the sigmoid form is the
+    same function, and the Pallas fc1 + GELU kernel (Pallas' interpreter on the CPU) gives the same output."""
+    import jax
+    import numpy as np
+    import suite
+    from ditjax import dit_decoder, nn
+    original = dit_decoder.ffn
+    monkeypatch.setattr(nn, "GELU_TANH_FORM", "tanh")
+    monkeypatch.setattr(dit_decoder, "ffn", original)       # set back after the test
+    params = dit_decoder.ffn_init(jax.random.key(0), 64, 256)
+    x = jax.random.normal(jax.random.key(1), (2, 64, 64))   # 128 rows: one row tile of the kernel
+    keys = (jax.random.key(2), jax.random.key(3))
+    ref = original(params, x, rate=0.0, keys=keys, train=False)
+    suite._apply_variant({"gelu": "sigmoid"})
+    assert nn.GELU_TANH_FORM == "sigmoid"
+    np.testing.assert_allclose(original(params, x, rate=0.0, keys=keys, train=False), ref, atol=2e-5)
+    monkeypatch.setattr(nn, "GELU_TANH_FORM", "tanh")
+    suite._apply_variant({"ffn": "pallas_fc1"})
+    assert dit_decoder.ffn is not original
+    np.testing.assert_allclose(dit_decoder.ffn(params, x, rate=0.0, keys=keys, train=False), ref, atol=2e-5)
+    # rows that do not fill a tile, and training with dropout, take the original path: equal to the last bit
+    odd = x[:, :10]
+    np.testing.assert_array_equal(dit_decoder.ffn(params, odd, rate=0.0, keys=keys, train=False),
+                                  original(params, odd, rate=0.0, keys=keys, train=False))
+    np.testing.assert_array_equal(dit_decoder.ffn(params, x, rate=0.1, keys=keys, train=True),
+                                  original(params, x, rate=0.1, keys=keys, train=True))
+    names = {c.name: c.spec for c in suite.cases(["rollout"], None, "aloha_transfer_cube", 20)}
+    assert names["roll_query_1024_gelu_sigmoid"]["gelu"] == "sigmoid"
+    assert names["roll_query_1024_pallas_fc1"]["ffn"] == "pallas_fc1"
