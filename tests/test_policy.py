@@ -415,3 +415,52 @@ def test_bad_inputs_raise_clear_errors(tiny):
             tiny.policy.loss(tiny.params, batch, key)
     with pytest.raises(ValueError, match="lacks camera"):
         tiny.policy.sample(tiny.params, {"images": {}, "proprio": good["proprio"]}, key)
+
+
+def _on_cuda_gpu():
+    return jax.default_backend() == "gpu" and ditjax.nn.cudnn_attention_available()
+
+
+def test_vmap_over_seeds_keeps_cudnn_attention_at_rollout_batches(monkeypatch):
+    """evaluate.py vmaps `sample` over stacked training seeds. At rollout batches "auto" takes cuDNN's attention,
+    whose custom call must batch over the seed axis rather than fail or fall back. Lowered for CUDA here (jax's
+    cuDNN version and capability checks stubbed, which only a GPU could answer); on a CUDA GPU the stacked call is
+    also run against one call per seed."""
+    cfg = ditjax.PolicyConfig.preset("tiny", cameras=(CAM,), image_size=(32, 32), chunk=100, compute_dtype="bfloat16")
+    policy = ditjax.make_policy(cfg)
+    n = -(-ditjax.nn.CUDNN_MIN_ROWS // cfg.chunk)          # worlds per seed: the decoder at the threshold
+    obs = {"images": {CAM: jax.ShapeDtypeStruct((n, 32, 32, 3), jnp.uint8)},
+           "proprio": jax.ShapeDtypeStruct((n, cfg.proprio_dim), jnp.float32)}
+    both = jax.jit(jax.vmap(policy.sample, in_axes=(0, None, None)))
+    if not _on_cuda_gpu():
+        fa = pytest.importorskip("jax._src.cudnn.fused_attention_stablehlo")
+        if not (hasattr(fa, "check_cudnn_version") and hasattr(fa, "check_compute_capability")):
+            pytest.skip("this jax names its cuDNN checks differently")
+        monkeypatch.setattr(fa, "check_cudnn_version", lambda *a, **k: None)
+        monkeypatch.setattr(fa, "check_compute_capability", lambda *a, **k: True)
+        monkeypatch.setattr(ditjax.nn, "cudnn_attention_available", lambda: True)
+    params = jax.eval_shape(policy.init, jax.random.key(0))
+    stacked = jax.tree_util.tree_map(lambda x: jax.ShapeDtypeStruct((2, *x.shape), x.dtype), params)
+    text = both.trace(stacked, obs, jax.random.key(1)).lower(lowering_platforms=("cuda",)).as_text()
+    calls = [line for line in text.splitlines() if "custom_call @__cudnn$fmha" in line]
+    # one per decoder layer in the DDIM scan's body (the encoder's few tokens stay under the threshold: XLA's)
+    assert len(calls) == cfg.dec_layers, len(calls)
+    assert all(f"tensor<{2 * n}x{cfg.chunk}x" in line for line in calls)   # both seeds in one batched call
+    if not _on_cuda_gpu():
+        return
+    seeds = []
+    for s in (0, 1):   # perturbed, so the seeds act differently and the gates are open
+        p = policy.init(jax.random.key(s))
+        leaves, tree = jax.tree_util.tree_flatten(p)
+        ks = jax.random.split(jax.random.key(10 + s), len(leaves))
+        seeds.append(jax.tree_util.tree_unflatten(tree, [x + 0.05 * jax.random.normal(k, x.shape)
+                                                         for x, k in zip(leaves, ks)]))
+    rng = np.random.default_rng(0)
+    real = {"images": {CAM: jnp.asarray(rng.integers(0, 256, (n, 32, 32, 3), dtype=np.uint8))},
+            "proprio": jnp.asarray(rng.normal(size=(n, cfg.proprio_dim)), jnp.float32)}
+    key = jax.random.key(2)
+    got = np.asarray(both(jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), *seeds), real, key), np.float32)
+    one = jax.jit(policy.sample)
+    for i, p in enumerate(seeds):
+        np.testing.assert_allclose(got[i], np.asarray(one(p, real, key), np.float32), atol=0.05)
+    assert np.abs(got[0] - got[1]).mean() > 0.01
