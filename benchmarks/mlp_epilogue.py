@@ -39,11 +39,14 @@ def gelu_f32_gemm(p, x):
     return nn.dense(p["fc2"], nn.gelu_tanh(h).astype(x.dtype))
 
 
+def gelu_tanh_as_sigmoid(h):
+    """nn.gelu_tanh's function, 0.5 h (1 + tanh u) = h sigmoid(2u), u = sqrt(2/pi) (h + 0.044715 h^3)."""
+    return h * jax.nn.sigmoid(1.5957691216057308 * (h + 0.044715 * h * h * h))
+
+
 def gelu_sigmoid(p, x):
-    """The same function as 0.5 x (1 + tanh u) = x sigmoid(2u), in bf16."""
-    h = nn.dense(p["fc1"], x)
-    u = 1.5957691216057308 * (h + 0.044715 * h * h * h)
-    return nn.dense(p["fc2"], h * jax.nn.sigmoid(u))
+    """The MLP with the sigmoid form of its GELU, in bf16."""
+    return nn.dense(p["fc2"], gelu_tanh_as_sigmoid(nn.dense(p["fc1"], x)))
 
 
 def _fc1_gelu_kernel(x_ref, w_ref, b_ref, o_ref, *, bk):

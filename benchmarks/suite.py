@@ -68,8 +68,9 @@ def _apply_variant(spec):
         nn.ATTENTION_IMPLEMENTATION = None if spec["attention"] == "xla" else spec["attention"]
     if spec.get("cudnn_fused_qkv"):  # cuDNN attention on q/k/v sliced out of one fused projection
         nn.CUDNN_SEPARATE_QKV = False
-    if spec.get("gelu"):  # "sigmoid": the tanh-GELU as x * sigmoid(2u)
-        nn.GELU_TANH_FORM = spec["gelu"]
+    if spec.get("gelu") == "sigmoid":  # the tanh-GELU as x * sigmoid(2u), the same function
+        from mlp_epilogue import gelu_tanh_as_sigmoid
+        nn.gelu_tanh = gelu_tanh_as_sigmoid
     if spec.get("ffn") == "pallas_fc1":  # inference FFNs with fc1 + GELU as one Pallas kernel (mlp_epilogue.py)
         _use_pallas_fc1()
     if spec.get("fused_layout"):  # the fused decoder's switches, e.g. {"SPLIT_QKV": True, "ROW_TILE": 64}

@@ -369,17 +369,7 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
 
 # ----------------------------------------------------------------------------------------------- MLP
 
-# "sigmoid": tanh-GELU computed as x * sigmoid(2u), the same function with different rounding (5% faster on
-# dit_release's MLP at 102,400 rows on an H200, twenty-third session); "tanh": jax.nn.gelu's formula
-GELU_TANH_FORM = "tanh"
-
-
 def gelu_tanh(x):
-    """GELU's tanh approximation 0.5 x (1 + tanh(u)), u = sqrt(2/pi) (x + 0.044715 x^3)."""
-    if GELU_TANH_FORM == "sigmoid":  # 0.5 (1 + tanh u) = sigmoid(2u)
-        return x * jax.nn.sigmoid((2 * math.sqrt(2 / math.pi)) * (x + 0.044715 * x * x * x))
-    if GELU_TANH_FORM != "tanh":
-        raise ValueError(f"nn.GELU_TANH_FORM must be 'tanh' or 'sigmoid', not {GELU_TANH_FORM!r}")
     return jax.nn.gelu(x, approximate=True)
 
 

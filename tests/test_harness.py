@@ -181,16 +181,19 @@ def test_suite_gelu_and_pallas_fc1_variants_compute_the_same_ffn(monkeypatch):
     import suite
     from ditjax import dit_decoder, nn
     original = dit_decoder.ffn
-    monkeypatch.setattr(nn, "GELU_TANH_FORM", "tanh")
-    monkeypatch.setattr(dit_decoder, "ffn", original)       # set back after the test
+    monkeypatch.setattr(nn, "gelu_tanh", nn.gelu_tanh)      # both set back after the test
+    monkeypatch.setattr(dit_decoder, "ffn", original)
     params = dit_decoder.ffn_init(jax.random.key(0), 64, 256)
     x = jax.random.normal(jax.random.key(1), (2, 64, 64))   # 128 rows: one row tile of the kernel
     keys = (jax.random.key(2), jax.random.key(3))
     ref = original(params, x, rate=0.0, keys=keys, train=False)
+    tanh_gelu = nn.gelu_tanh
     suite._apply_variant({"gelu": "sigmoid"})
-    assert nn.GELU_TANH_FORM == "sigmoid"
+    assert nn.gelu_tanh is not tanh_gelu
+    grid = jax.numpy.linspace(-12.0, 12.0, 4001)
+    np.testing.assert_allclose(nn.gelu_tanh(grid), tanh_gelu(grid), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(original(params, x, rate=0.0, keys=keys, train=False), ref, atol=2e-5)
-    monkeypatch.setattr(nn, "GELU_TANH_FORM", "tanh")
+    monkeypatch.setattr(nn, "gelu_tanh", tanh_gelu)
     suite._apply_variant({"ffn": "pallas_fc1"})
     assert dit_decoder.ffn is not original
     np.testing.assert_allclose(dit_decoder.ffn(params, x, rate=0.0, keys=keys, train=False), ref, atol=2e-5)

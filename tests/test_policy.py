@@ -227,18 +227,6 @@ def test_dense_fused_equals_separate_layers():
         np.testing.assert_allclose(np.asarray(got), np.asarray(ditjax.nn.dense(layer, x)), rtol=1e-6, atol=1e-6)
 
 
-def test_gelu_sigmoid_form_is_the_tanh_approximation(monkeypatch):
-    x = jnp.linspace(-12.0, 12.0, 4001)
-    ref = jax.nn.gelu(x, approximate=True)
-    monkeypatch.setattr(ditjax.nn, "GELU_TANH_FORM", "sigmoid")
-    np.testing.assert_allclose(ditjax.nn.gelu_tanh(x), ref, rtol=1e-5, atol=1e-6)
-    got16 = ditjax.nn.gelu_tanh(x.astype(jnp.bfloat16)).astype(jnp.float32)   # bf16: within its rounding
-    np.testing.assert_allclose(got16, ref, rtol=2 ** -6, atol=2 ** -7)
-    monkeypatch.setattr(ditjax.nn, "GELU_TANH_FORM", "erf")
-    with pytest.raises(ValueError, match="GELU_TANH_FORM"):
-        ditjax.nn.gelu_tanh(x)
-
-
 def test_auto_attention_takes_cudnn_only_for_large_half_precision_batches_where_it_runs(monkeypatch):
     pick = ditjax.nn.attention_implementation
     big = (-(-ditjax.nn.CUDNN_MIN_ROWS // 100), 100, 8, 64)         # [B, T, H, Dh] at the threshold
