@@ -9,8 +9,9 @@ and XLA upcasts a bf16 tanh to f32 with converts. This times `dit_release`'s MLP
 query's rows in a few formulations, and reports per variant whether the compiled program has a GELU epilogue,
 its kernels per call, and its largest difference from the f32 formula. Writes DIR/mlp_epilogue.md.
 
-The `pallas ...` variants compute fc1 and the GELU in one Pallas (Triton) kernel, so the [rows, 2048] hidden is
-written once, already activated, and fc2 stays XLA's GEMM. Each is one tile shape (rows x columns x K step,
+The `pallas fc1+GELU` variants compute fc1 and the GELU in one Pallas (Triton) kernel, so the [rows, 2048] hidden
+is written once, already activated, and fc2 stays XLA's GEMM. The `pallas GELU+fc2` variants leave fc1 to XLA and
+apply the GELU inside fc2's kernel as it loads the hidden. Each is one tile shape (rows x columns x K step,
 warps, pipeline stages). Off a GPU they run in Pallas' interpreter (`--interpret`, for a check only).
 """
 
@@ -62,18 +63,49 @@ def _fc1_gelu_kernel(x_ref, w_ref, b_ref, o_ref, *, bk):
 
 def fc1_gelu_pallas(x, w, b, *, bm=128, bn=128, bk=64, warps=4, stages=3, interpret=False):
     """gelu(x @ w + b) for x [M, K], w [K, N], b [N] as one Pallas kernel over (M/bm, N/bn) tiles."""
+    return _tiled_call(_fc1_gelu_kernel, x, w, b, bm=bm, bn=bn, bk=bk, warps=warps, stages=stages,
+                       interpret=interpret)
+
+
+def _gelu_fc2_kernel(h_ref, w_ref, b_ref, o_ref, *, bk):
+    """One (rows, columns) tile of gelu(h) @ w + b: the GELU applied to each K step of h as it is loaded."""
+    from jax.experimental import pallas as pl
+
+    def step(i, acc):
+        ks = pl.ds(i * bk, bk)
+        a = nn.gelu_tanh(h_ref[:, ks].astype(jnp.float32)).astype(h_ref.dtype)
+        return acc + jnp.dot(a, w_ref[ks, :], preferred_element_type=jnp.float32)
+    acc = jax.lax.fori_loop(0, h_ref.shape[1] // bk, step, jnp.zeros(o_ref.shape, jnp.float32))
+    o_ref[...] = (acc + b_ref[...].astype(jnp.float32)[None]).astype(o_ref.dtype)
+
+
+def _tiled_call(kernel, x, w, b, *, bm, bn, bk, warps, stages, interpret):
+    """pallas_call of kernel(x_ref, w_ref, b_ref, o_ref) over (M/bm, N/bn) tiles of x [M, K] @ w [K, N]."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plgpu
     (m, k), n = x.shape, w.shape[1]
     if m % bm or n % bn or k % bk:
-        raise ValueError(f"fc1_gelu_pallas: shape {(m, k, n)} is not a multiple of the tile {(bm, bk, bn)}")
+        raise ValueError(f"shape {(m, k, n)} is not a multiple of the tile {(bm, bk, bn)}")
     return pl.pallas_call(
-        functools.partial(_fc1_gelu_kernel, bk=bk), out_shape=jax.ShapeDtypeStruct((m, n), x.dtype),
-        grid=(m // bm, n // bn),
+        functools.partial(kernel, bk=bk), out_shape=jax.ShapeDtypeStruct((m, n), x.dtype), grid=(m // bm, n // bn),
         in_specs=[pl.BlockSpec((bm, k), lambda i, j: (i, 0)), pl.BlockSpec((k, bn), lambda i, j: (0, j)),
                   pl.BlockSpec((bn,), lambda i, j: (j,))],
         out_specs=pl.BlockSpec((bm, bn), lambda i, j: (i, j)),
         compiler_params=plgpu.CompilerParams(num_warps=warps, num_stages=stages), interpret=interpret)(x, w, b)
+
+
+def gelu_fc2_pallas(h, w, b, *, bm=128, bn=128, bk=64, warps=4, stages=3, interpret=False):
+    """gelu(h) @ w + b for h [M, K] as one Pallas kernel, the GELU applied to h's tiles as they are loaded."""
+    return _tiled_call(_gelu_fc2_kernel, h, w, b, bm=bm, bn=bn, bk=bk, warps=warps, stages=stages,
+                       interpret=interpret)
+
+
+def mlp_pallas_fc2(p, x, *, interpret=False, **tile):
+    """nn.mlp with fc1 XLA's GEMM (bias epilogue) and the GELU inside fc2's Pallas kernel: the hidden is written
+    once and read once, and no elementwise kernel runs between the GEMMs."""
+    h = nn.dense(p["fc1"], x)
+    out = gelu_fc2_pallas(h.reshape(-1, h.shape[-1]), p["fc2"]["w"], p["fc2"]["b"], interpret=interpret, **tile)
+    return out.reshape(*x.shape[:-1], out.shape[-1])
 
 
 def mlp_pallas_fc1(p, x, *, interpret=False, **tile):
@@ -83,12 +115,16 @@ def mlp_pallas_fc1(p, x, *, interpret=False, **tile):
 
 
 # (rows, columns, K step, warps, stages): Hopper's wgmma wants 64-row multiples and 4-warp groups
-TILES = [(128, 128, 64, 4, 3), (128, 256, 64, 8, 3), (128, 128, 128, 8, 2), (64, 256, 64, 4, 3)]
+TILES = [(128, 128, 64, 4, 3), (128, 256, 64, 8, 3), (128, 256, 64, 8, 4), (256, 128, 64, 8, 3)]
+# fc2's tiles: N = 512 in one (no GELU recomputed across column tiles) or two column tiles
+FC2_TILES = [(128, 128, 64, 4, 3), (128, 256, 64, 8, 3), (64, 512, 64, 8, 3), (128, 512, 32, 8, 3)]
 
 VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm,
             "sigmoid form": gelu_sigmoid,
             **{f"pallas fc1+GELU {bm}x{bn}x{bk} w{w} s{st}": functools.partial(
-                mlp_pallas_fc1, bm=bm, bn=bn, bk=bk, warps=w, stages=st) for bm, bn, bk, w, st in TILES}}
+                mlp_pallas_fc1, bm=bm, bn=bn, bk=bk, warps=w, stages=st) for bm, bn, bk, w, st in TILES},
+            **{f"pallas GELU+fc2 {bm}x{bn}x{bk} w{w} s{st}": functools.partial(
+                mlp_pallas_fc2, bm=bm, bn=bn, bk=bk, warps=w, stages=st) for bm, bn, bk, w, st in FC2_TILES}}
 
 
 def main():

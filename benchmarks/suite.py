@@ -71,8 +71,8 @@ def _apply_variant(spec):
     if spec.get("gelu") == "sigmoid":  # the tanh-GELU as x * sigmoid(2u), the same function
         from mlp_epilogue import gelu_tanh_as_sigmoid
         nn.gelu_tanh = gelu_tanh_as_sigmoid
-    if spec.get("ffn") == "pallas_fc1":  # inference FFNs with fc1 + GELU as one Pallas kernel (mlp_epilogue.py)
-        _use_pallas_fc1()
+    if spec.get("ffn"):  # "pallas_fc1" / "pallas_fc2": inference FFNs with the GELU inside a Pallas GEMM
+        _use_pallas_ffn(spec["ffn"])
     if spec.get("fused_layout"):  # the fused decoder's switches, e.g. {"SPLIT_QKV": True, "ROW_TILE": 64}
         from ditjax import fused_decoder
         for name, value in spec["fused_layout"].items():
@@ -100,27 +100,35 @@ def _apply_variant(spec):
         vision.POOL_BACKWARD = "interior_pad"
 
 
-PALLAS_FC1_TILE = dict(bm=128, bn=256, bk=64, warps=8, stages=3)
+PALLAS_FFN_TILES = {"pallas_fc1": dict(bm=128, bn=256, bk=64, warps=8, stages=3),
+                    "pallas_fc2": dict(bm=128, bn=256, bk=64, warps=8, stages=3)}
 
 
-def _use_pallas_fc1():
-    """dit_decoder.ffn without dropout: linear1 + GELU in mlp_epilogue's Pallas kernel where the rows divide
-    and widths divide into its tiles, linear2 XLA's GEMM; anything else (training, other shapes) the original."""
+def _use_pallas_ffn(which):
+    """dit_decoder.ffn without dropout with its GELU inside a Pallas GEMM (mlp_epilogue.py): "pallas_fc1" fuses
+    linear1 + GELU (linear2 XLA's), "pallas_fc2" applies the GELU as linear2's kernel loads the hidden (linear1
+    XLA's). Shapes that do not divide into the tile, and training with dropout, keep the original."""
     import jax
-    from mlp_epilogue import fc1_gelu_pallas
+    import mlp_epilogue
     from ditjax import dit_decoder, nn
     original = dit_decoder.ffn
     interpret = jax.default_backend() != "gpu"  # Pallas' interpreter off the GPU (the CPU test)
+    t = PALLAS_FFN_TILES[which]
+    tiled = "linear1" if which == "pallas_fc1" else "linear2"
 
     def ffn(params, x, *, rate, keys, train):
         rows = int(np.prod(x.shape[:-1]))
-        w, b = params["linear1"]["w"], params["linear1"]["b"]
-        t = PALLAS_FC1_TILE
+        w, b = params[tiled]["w"], params[tiled]["b"]
         if (train and rate) or rows % t["bm"] or w.shape[0] % t["bk"] or w.shape[1] % t["bn"]:
             return original(params, x, rate=rate, keys=keys, train=train)
-        h = fc1_gelu_pallas(x.reshape(rows, x.shape[-1]), w.astype(x.dtype), b.astype(x.dtype), interpret=interpret,
-                            **PALLAS_FC1_TILE)
-        return nn.dense(params["linear2"], h.reshape(*x.shape[:-1], w.shape[1]))
+        flat = x.reshape(rows, x.shape[-1])
+        if which == "pallas_fc1":
+            h = mlp_epilogue.fc1_gelu_pallas(flat, w.astype(x.dtype), b.astype(x.dtype), interpret=interpret, **t)
+            out = nn.dense(params["linear2"], h)
+        else:
+            out = mlp_epilogue.gelu_fc2_pallas(nn.dense(params["linear1"], flat), w.astype(x.dtype),
+                                               b.astype(x.dtype), interpret=interpret, **t)
+        return out.reshape(*x.shape[:-1], out.shape[-1])
     dit_decoder.ffn = ffn
 
 
@@ -818,6 +826,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         second.append(lat(f"roll_query_{n_query}_pallas_fc1", n_query, "bf16",
                           f"plan + fc1 and GELU in one Pallas kernel, one rollout query of {n_query} worlds",
                           mem=0.3, iters=10, ffn="pallas_fc1", profile=3))
+        second.append(lat(f"roll_query_{n_query}_pallas_fc2", n_query, "bf16",
+                          f"plan + GELU inside fc2's Pallas kernel, one rollout query of {n_query} worlds",
+                          mem=0.3, iters=10, ffn="pallas_fc2", profile=3))
         second.append(lat(f"roll_query_{n_query}_cublaslt", n_query, "bf16",
                           f"plan + cuBLASLt epilogues, one rollout query of {n_query} worlds", mem=0.3, iters=10,
                           env=CUBLASLT, profile=3))

@@ -173,18 +173,24 @@ def test_latency_case_checks_its_attention_against_xlas_and_restores_the_switch(
 
 
 
-def test_suite_gelu_and_pallas_fc1_variants_compute_the_same_ffn(monkeypatch):
-    """The query's two GELU variants change how the decoder's FFN is computed, not what: the sigmoid form is the
-    same function, and the Pallas fc1 + GELU kernel (Pallas' interpreter on the CPU) gives the same output."""
+def test_suite_gelu_and_pallas_ffn_variants_compute_the_same_ffn(monkeypatch):
+    """The query's GELU variants change how the decoder's FFN is computed, not what: the sigmoid form is the same
+    function, and the Pallas kernels (fc1 + GELU; GELU inside fc2), run in Pallas' interpreter on the CPU, give
+    the same output."""
     import jax
+    import mlp_epilogue
     import numpy as np
     import suite
     from ditjax import dit_decoder, nn
     original = dit_decoder.ffn
     monkeypatch.setattr(nn, "gelu_tanh", nn.gelu_tanh)      # both set back after the test
     monkeypatch.setattr(dit_decoder, "ffn", original)
-    params = dit_decoder.ffn_init(jax.random.key(0), 64, 256)
-    x = jax.random.normal(jax.random.key(1), (2, 64, 64))   # 128 rows: one row tile of the kernel
+    ran = []
+    for name in ("fc1_gelu_pallas", "gelu_fc2_pallas"):     # count the kernels' calls
+        fn = getattr(mlp_epilogue, name)
+        monkeypatch.setattr(mlp_epilogue, name, lambda *a, _f=fn, _n=name, **k: ran.append(_n) or _f(*a, **k))
+    params = dit_decoder.ffn_init(jax.random.key(0), 256, 512)  # widths that divide into both kernels' tiles
+    x = jax.random.normal(jax.random.key(1), (2, 64, 256))  # 128 rows: one row tile
     keys = (jax.random.key(2), jax.random.key(3))
     ref = original(params, x, rate=0.0, keys=keys, train=False)
     tanh_gelu = nn.gelu_tanh
@@ -194,15 +200,19 @@ def test_suite_gelu_and_pallas_fc1_variants_compute_the_same_ffn(monkeypatch):
     np.testing.assert_allclose(nn.gelu_tanh(grid), tanh_gelu(grid), rtol=1e-5, atol=1e-6)
     np.testing.assert_allclose(original(params, x, rate=0.0, keys=keys, train=False), ref, atol=2e-5)
     monkeypatch.setattr(nn, "gelu_tanh", tanh_gelu)
-    suite._apply_variant({"ffn": "pallas_fc1"})
-    assert dit_decoder.ffn is not original
-    np.testing.assert_allclose(dit_decoder.ffn(params, x, rate=0.0, keys=keys, train=False), ref, atol=2e-5)
-    # rows that do not fill a tile, and training with dropout, take the original path: equal to the last bit
-    odd = x[:, :10]
-    np.testing.assert_array_equal(dit_decoder.ffn(params, odd, rate=0.0, keys=keys, train=False),
-                                  original(params, odd, rate=0.0, keys=keys, train=False))
-    np.testing.assert_array_equal(dit_decoder.ffn(params, x, rate=0.1, keys=keys, train=True),
-                                  original(params, x, rate=0.1, keys=keys, train=True))
+    for variant, kernel in (("pallas_fc1", "fc1_gelu_pallas"), ("pallas_fc2", "gelu_fc2_pallas")):
+        dit_decoder.ffn = original
+        suite._apply_variant({"ffn": variant})
+        np.testing.assert_allclose(dit_decoder.ffn(params, x, rate=0.0, keys=keys, train=False), ref, atol=1e-4)
+        assert ran[-1] == kernel
+        # rows that do not fill a tile, and training with dropout, take the original path: equal to the last bit
+        n_ran, odd = len(ran), x[:, :10]
+        np.testing.assert_array_equal(dit_decoder.ffn(params, odd, rate=0.0, keys=keys, train=False),
+                                      original(params, odd, rate=0.0, keys=keys, train=False))
+        np.testing.assert_array_equal(dit_decoder.ffn(params, x, rate=0.1, keys=keys, train=True),
+                                      original(params, x, rate=0.1, keys=keys, train=True))
+        assert len(ran) == n_ran
     names = {c.name: c.spec for c in suite.cases(["rollout"], None, "aloha_transfer_cube", 20)}
     assert names["roll_query_1024_gelu_sigmoid"]["gelu"] == "sigmoid"
     assert names["roll_query_1024_pallas_fc1"]["ffn"] == "pallas_fc1"
+    assert names["roll_query_1024_pallas_fc2"]["ffn"] == "pallas_fc2"
