@@ -50,7 +50,15 @@ def gelu_sigmoid(p, x):
     return nn.dense(p["fc2"], gelu_tanh_as_sigmoid(nn.dense(p["fc1"], x)))
 
 
-def _fc1_gelu_kernel(x_ref, w_ref, b_ref, o_ref, *, bk):
+def _gelu_in_kernel(h, form):
+    """The tanh-GELU of an f32 tile inside a Pallas kernel. "tanh": jax.nn.gelu's formula (Triton calls
+    libdevice's tanhf); "exp": the same function as h / (1 + exp(-2u)), one exp and one division."""
+    if form == "exp":
+        return h / (1.0 + jnp.exp(-1.5957691216057308 * (h + 0.044715 * h * h * h)))
+    return nn.gelu_tanh(h)
+
+
+def _fc1_gelu_kernel(x_ref, w_ref, b_ref, o_ref, *, bk, form):
     """One (rows, columns) tile of gelu(x @ w + b): K in steps of bk, accumulated in f32, GELU in f32."""
     from jax.experimental import pallas as pl
 
@@ -58,28 +66,28 @@ def _fc1_gelu_kernel(x_ref, w_ref, b_ref, o_ref, *, bk):
         ks = pl.ds(i * bk, bk)
         return acc + jnp.dot(x_ref[:, ks], w_ref[ks, :], preferred_element_type=jnp.float32)
     acc = jax.lax.fori_loop(0, x_ref.shape[1] // bk, step, jnp.zeros(o_ref.shape, jnp.float32))
-    o_ref[...] = nn.gelu_tanh(acc + b_ref[...].astype(jnp.float32)[None]).astype(o_ref.dtype)
+    o_ref[...] = _gelu_in_kernel(acc + b_ref[...].astype(jnp.float32)[None], form).astype(o_ref.dtype)
 
 
-def fc1_gelu_pallas(x, w, b, *, bm=128, bn=128, bk=64, warps=4, stages=3, interpret=False):
+def fc1_gelu_pallas(x, w, b, *, bm=128, bn=128, bk=64, warps=4, stages=3, form="tanh", interpret=False):
     """gelu(x @ w + b) for x [M, K], w [K, N], b [N] as one Pallas kernel over (M/bm, N/bn) tiles."""
-    return _tiled_call(_fc1_gelu_kernel, x, w, b, bm=bm, bn=bn, bk=bk, warps=warps, stages=stages,
+    return _tiled_call(_fc1_gelu_kernel, x, w, b, bm=bm, bn=bn, bk=bk, warps=warps, stages=stages, form=form,
                        interpret=interpret)
 
 
-def _gelu_fc2_kernel(h_ref, w_ref, b_ref, o_ref, *, bk):
+def _gelu_fc2_kernel(h_ref, w_ref, b_ref, o_ref, *, bk, form):
     """One (rows, columns) tile of gelu(h) @ w + b: the GELU applied to each K step of h as it is loaded."""
     from jax.experimental import pallas as pl
 
     def step(i, acc):
         ks = pl.ds(i * bk, bk)
-        a = nn.gelu_tanh(h_ref[:, ks].astype(jnp.float32)).astype(h_ref.dtype)
+        a = _gelu_in_kernel(h_ref[:, ks].astype(jnp.float32), form).astype(h_ref.dtype)
         return acc + jnp.dot(a, w_ref[ks, :], preferred_element_type=jnp.float32)
     acc = jax.lax.fori_loop(0, h_ref.shape[1] // bk, step, jnp.zeros(o_ref.shape, jnp.float32))
     o_ref[...] = (acc + b_ref[...].astype(jnp.float32)[None]).astype(o_ref.dtype)
 
 
-def _tiled_call(kernel, x, w, b, *, bm, bn, bk, warps, stages, interpret):
+def _tiled_call(kernel, x, w, b, *, bm, bn, bk, warps, stages, form, interpret):
     """pallas_call of kernel(x_ref, w_ref, b_ref, o_ref) over (M/bm, N/bn) tiles of x [M, K] @ w [K, N]."""
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plgpu
@@ -87,16 +95,16 @@ def _tiled_call(kernel, x, w, b, *, bm, bn, bk, warps, stages, interpret):
     if m % bm or n % bn or k % bk:
         raise ValueError(f"shape {(m, k, n)} is not a multiple of the tile {(bm, bk, bn)}")
     return pl.pallas_call(
-        functools.partial(kernel, bk=bk), out_shape=jax.ShapeDtypeStruct((m, n), x.dtype), grid=(m // bm, n // bn),
+        functools.partial(kernel, bk=bk, form=form), out_shape=jax.ShapeDtypeStruct((m, n), x.dtype), grid=(m // bm, n // bn),
         in_specs=[pl.BlockSpec((bm, k), lambda i, j: (i, 0)), pl.BlockSpec((k, bn), lambda i, j: (0, j)),
                   pl.BlockSpec((bn,), lambda i, j: (j,))],
         out_specs=pl.BlockSpec((bm, bn), lambda i, j: (i, j)),
         compiler_params=plgpu.CompilerParams(num_warps=warps, num_stages=stages), interpret=interpret)(x, w, b)
 
 
-def gelu_fc2_pallas(h, w, b, *, bm=128, bn=128, bk=64, warps=4, stages=3, interpret=False):
+def gelu_fc2_pallas(h, w, b, *, bm=128, bn=128, bk=64, warps=4, stages=3, form="tanh", interpret=False):
     """gelu(h) @ w + b for h [M, K] as one Pallas kernel, the GELU applied to h's tiles as they are loaded."""
-    return _tiled_call(_gelu_fc2_kernel, h, w, b, bm=bm, bn=bn, bk=bk, warps=warps, stages=stages,
+    return _tiled_call(_gelu_fc2_kernel, h, w, b, bm=bm, bn=bn, bk=bk, warps=warps, stages=stages, form=form,
                        interpret=interpret)
 
 
@@ -114,17 +122,24 @@ def mlp_pallas_fc1(p, x, *, interpret=False, **tile):
     return nn.dense(p["fc2"], h.reshape(*x.shape[:-1], h.shape[-1]))
 
 
-# (rows, columns, K step, warps, stages): Hopper's wgmma wants 64-row multiples and 4-warp groups
-TILES = [(128, 128, 64, 4, 3), (128, 256, 64, 8, 3), (128, 256, 64, 8, 4), (256, 128, 64, 8, 3)]
-# fc2's tiles: N = 512 in one (no GELU recomputed across column tiles) or two column tiles
-FC2_TILES = [(128, 128, 64, 4, 3), (128, 256, 64, 8, 3), (64, 512, 64, 8, 3), (128, 512, 32, 8, 3)]
+# (rows, columns, K step, warps, stages, GELU form): Hopper's wgmma wants 64-row multiples and 4-warp groups
+TILES = [(128, 128, 64, 4, 3, "tanh"), (128, 256, 64, 8, 3, "tanh"), (128, 256, 64, 8, 3, "exp"),
+         (256, 128, 64, 8, 3, "exp")]
+# fc2's tiles: N = 512 in one column tile (the GELU computed once per element) or in two
+FC2_TILES = [(128, 256, 64, 8, 3, "tanh"), (128, 256, 64, 8, 3, "exp"), (64, 512, 64, 8, 3, "exp"),
+             (128, 128, 64, 4, 3, "exp"), (128, 512, 32, 8, 3, "exp")]
+
+
+def _tile_name(bm, bn, bk, w, st, form):
+    return f"{bm}x{bn}x{bk} w{w} s{st} {form}"
+
 
 VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm,
             "sigmoid form": gelu_sigmoid,
-            **{f"pallas fc1+GELU {bm}x{bn}x{bk} w{w} s{st}": functools.partial(
-                mlp_pallas_fc1, bm=bm, bn=bn, bk=bk, warps=w, stages=st) for bm, bn, bk, w, st in TILES},
-            **{f"pallas GELU+fc2 {bm}x{bn}x{bk} w{w} s{st}": functools.partial(
-                mlp_pallas_fc2, bm=bm, bn=bn, bk=bk, warps=w, stages=st) for bm, bn, bk, w, st in FC2_TILES}}
+            **{f"pallas fc1+GELU {_tile_name(*t)}": functools.partial(
+                mlp_pallas_fc1, **dict(zip(("bm", "bn", "bk", "warps", "stages", "form"), t))) for t in TILES},
+            **{f"pallas GELU+fc2 {_tile_name(*t)}": functools.partial(
+                mlp_pallas_fc2, **dict(zip(("bm", "bn", "bk", "warps", "stages", "form"), t))) for t in FC2_TILES}}
 
 
 def main():

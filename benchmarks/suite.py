@@ -100,8 +100,8 @@ def _apply_variant(spec):
         vision.POOL_BACKWARD = "interior_pad"
 
 
-PALLAS_FFN_TILES = {"pallas_fc1": dict(bm=128, bn=256, bk=64, warps=8, stages=3),
-                    "pallas_fc2": dict(bm=128, bn=256, bk=64, warps=8, stages=3)}
+PALLAS_FFN_TILES = {"pallas_fc1": dict(bm=128, bn=256, bk=64, warps=8, stages=3, form="exp"),
+                    "pallas_fc2": dict(bm=64, bn=512, bk=64, warps=8, stages=3, form="exp")}
 
 
 def _use_pallas_ffn(which):
