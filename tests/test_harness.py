@@ -189,8 +189,10 @@ def test_suite_gelu_and_pallas_ffn_variants_compute_the_same_ffn(monkeypatch):
     for name in ("fc1_gelu_pallas", "gelu_fc2_pallas"):     # count the kernels' calls
         fn = getattr(mlp_epilogue, name)
         monkeypatch.setattr(mlp_epilogue, name, lambda *a, _f=fn, _n=name, **k: ran.append(_n) or _f(*a, **k))
-    params = dit_decoder.ffn_init(jax.random.key(0), 256, 512)  # widths that divide into both kernels' tiles
-    x = jax.random.normal(jax.random.key(1), (2, 64, 256))  # 128 rows: one row tile
+    tiles = suite.PALLAS_FFN_TILES.values()
+    width = max(max(t["bn"], t["bk"]) for t in tiles)        # widths that divide into both kernels' tiles
+    params = dit_decoder.ffn_init(jax.random.key(0), width, width)
+    x = jax.random.normal(jax.random.key(1), (2, 64, width))  # 128 rows: whole row tiles
     keys = (jax.random.key(2), jax.random.key(3))
     ref = original(params, x, rate=0.0, keys=keys, train=False)
     tanh_gelu = nn.gelu_tanh
