@@ -18,11 +18,10 @@ warps, pipeline stages). Off a GPU they run in Pallas' interpreter (`--interpret
 from __future__ import annotations
 
 import argparse
+import functools
 import re
 import tempfile
 from pathlib import Path
-
-import functools
 
 import jax
 import jax.numpy as jnp
@@ -32,6 +31,7 @@ from common import kernel_profile, markdown_table, time_calls
 from ditjax import nn
 
 D, FFN = 512, 2048
+TWO_SQRT_2_OVER_PI = 1.5957691216057308  # 2 sqrt(2/pi): 0.5 (1 + tanh u) = sigmoid(2u)
 
 
 def gelu_f32_gemm(p, x):
@@ -42,7 +42,7 @@ def gelu_f32_gemm(p, x):
 
 def gelu_tanh_as_sigmoid(h):
     """nn.gelu_tanh's function, 0.5 h (1 + tanh u) = h sigmoid(2u), u = sqrt(2/pi) (h + 0.044715 h^3)."""
-    return h * jax.nn.sigmoid(1.5957691216057308 * (h + 0.044715 * h * h * h))
+    return h * jax.nn.sigmoid(TWO_SQRT_2_OVER_PI * (h + 0.044715 * h * h * h))
 
 
 def gelu_sigmoid(p, x):
@@ -54,7 +54,7 @@ def _gelu_in_kernel(h, form):
     """The tanh-GELU of an f32 tile inside a Pallas kernel. "tanh": jax.nn.gelu's formula (Triton calls
     libdevice's tanhf); "exp": the same function as h / (1 + exp(-2u)), one exp and one division."""
     if form == "exp":
-        return h / (1.0 + jnp.exp(-1.5957691216057308 * (h + 0.044715 * h * h * h)))
+        return h / (1.0 + jnp.exp(-TWO_SQRT_2_OVER_PI * (h + 0.044715 * h * h * h)))
     return nn.gelu_tanh(h)
 
 
@@ -95,7 +95,8 @@ def _tiled_call(kernel, x, w, b, *, bm, bn, bk, warps, stages, form, interpret):
     if m % bm or n % bn or k % bk:
         raise ValueError(f"shape {(m, k, n)} is not a multiple of the tile {(bm, bk, bn)}")
     return pl.pallas_call(
-        functools.partial(kernel, bk=bk, form=form), out_shape=jax.ShapeDtypeStruct((m, n), x.dtype), grid=(m // bm, n // bn),
+        functools.partial(kernel, bk=bk, form=form), out_shape=jax.ShapeDtypeStruct((m, n), x.dtype),
+        grid=(m // bm, n // bn),
         in_specs=[pl.BlockSpec((bm, k), lambda i, j: (i, 0)), pl.BlockSpec((k, bn), lambda i, j: (0, j)),
                   pl.BlockSpec((bn,), lambda i, j: (j,))],
         out_specs=pl.BlockSpec((bm, bn), lambda i, j: (i, j)),
