@@ -91,11 +91,11 @@ def test_stacked_seeds_equal_separate_calls(tiny):
     p0, p1 = trained_like(0), trained_like(1)
     keys = jax.random.split(jax.random.PRNGKey(3), 2)
     kw = dict(steps=6, query_every=2)
-    single = jax.jit(lambda p, k: rollout(policy, p, env, k, frames=1, **kw))
-    stacked = jax.jit(lambda p, k: rollout_seeds(policy, p, env, k, frames=1, **kw))
+    single = jax.jit(lambda p, k: rollout(policy, p, env, k, frames=2, **kw))  # frames of both worlds
+    stacked = jax.jit(lambda p, k: rollout_seeds(policy, p, env, k, frames=2, **kw))
     both = stacked(jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), p0, p1), keys)
-    for i, p in enumerate((p0, p1)):
-        one = single(p, keys)
+    separate = [single(p, keys) for p in (p0, p1)]
+    for i, one in enumerate(separate):
         for k in ("success", "length", "diverged"):
             np.testing.assert_array_equal(np.asarray(both[k][i]), np.asarray(one[k]))
         # progress is a distance-based float: batching over seeds may change its last bits
@@ -104,14 +104,16 @@ def test_stacked_seeds_equal_separate_calls(tiny):
         # round-off then passes through 3 queries x 2 denoising steps and the closed loop: 4e-5 measured
         np.testing.assert_allclose(np.asarray(both["frames"]["action"][i]), np.asarray(one["frames"]["action"]),
                                    rtol=1e-4, atol=2e-4)
-    assert both["frames"]["images"]["cam_high"].shape == (2, 6, 1, 32, 32, 3)
+    assert both["frames"]["images"]["cam_high"].shape == (2, 6, 2, 32, 32, 3)
     # different seeds act differently
     assert not np.allclose(np.asarray(both["frames"]["action"][0]), np.asarray(both["frames"]["action"][1]))
-    # An episode depends only on its own key: world 0 run alone acts as it did beside world 1 (the policy's
-    # noise is drawn per world, not for the batch; only float round-off of the batch size remains).
-    alone = single(p0, keys[:1])
-    np.testing.assert_allclose(np.asarray(alone["frames"]["action"]), np.asarray(single(p0, keys)["frames"]["action"]),
-                               rtol=1e-4, atol=2e-4)
+    # An episode depends only on its own key: world 0's key, moved to the second row beside another partner,
+    # acts as it did in the first row (reset and policy noise are drawn per world, not for the batch or from
+    # the first key). Same batch shape, so the compiled rollout is reused.
+    moved = np.asarray(single(p0, jnp.stack([jax.random.PRNGKey(5), keys[0]]))["frames"]["action"])
+    first = np.asarray(separate[0]["frames"]["action"])
+    np.testing.assert_allclose(moved[:, 1], first[:, 0], rtol=1e-4, atol=2e-4)
+    assert not np.allclose(moved[:, 0], first[:, 1])  # the new partner really is another episode
 
 
 def test_noise_per_row_key_ignores_the_rest_of_the_batch():
