@@ -17,3 +17,19 @@ _CACHE = os.environ.get("DITJAX_TEST_JIT_CACHE", os.path.join(tempfile.gettempdi
 jax.config.update("jax_compilation_cache_dir", _CACHE)
 jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
 jax.config.update("jax_persistent_cache_min_entry_size_bytes", 0)
+
+# The suite's longest files, longest first (seconds on a 2-core machine, benchmarks/RESULTS.md, twenty-fifth
+# session). With `--dist loadfile --no-loadscope-reorder` (.ci/run) xdist hands files to its two workers in
+# collection order; its default order, most tests first, started these last, and one worker ran on alone.
+LONGEST_FILES = ("test_aloha_tasks.py", "test_rollout.py", "test_evaluate_cli.py", "test_train.py",
+                 "test_experts.py", "test_franka.py")
+
+
+def pytest_collection_modifyitems(config, items):
+    """The longest files first, then the others with the most tests first (xdist's own heuristic); each file's
+    tests keep their order."""
+    per_file = {}
+    for item in items:
+        per_file[item.path.name] = per_file.get(item.path.name, 0) + 1
+    rank = {name: i for i, name in enumerate(LONGEST_FILES)}
+    items.sort(key=lambda item: (rank.get(item.path.name, len(rank)), -per_file[item.path.name]))
