@@ -40,9 +40,14 @@ def gelu_f32_gemm(p, x):
     return nn.dense(p["fc2"], nn.gelu_tanh(h).astype(x.dtype))
 
 
+def _two_u(h):
+    """2u of the tanh-GELU, u = sqrt(2/pi) (h + 0.044715 h^3)."""
+    return TWO_SQRT_2_OVER_PI * (h + 0.044715 * h * h * h)
+
+
 def gelu_tanh_as_sigmoid(h):
-    """nn.gelu_tanh's function, 0.5 h (1 + tanh u) = h sigmoid(2u), u = sqrt(2/pi) (h + 0.044715 h^3)."""
-    return h * jax.nn.sigmoid(TWO_SQRT_2_OVER_PI * (h + 0.044715 * h * h * h))
+    """nn.gelu_tanh's function, 0.5 h (1 + tanh u) = h sigmoid(2u)."""
+    return h * jax.nn.sigmoid(_two_u(h))
 
 
 def gelu_sigmoid(p, x):
@@ -54,7 +59,7 @@ def _gelu_in_kernel(h, form):
     """The tanh-GELU of an f32 tile inside a Pallas kernel. "tanh": jax.nn.gelu's formula (Triton calls
     libdevice's tanhf); "exp": the same function as h / (1 + exp(-2u)), one exp and one division."""
     if form == "exp":
-        return h / (1.0 + jnp.exp(-TWO_SQRT_2_OVER_PI * (h + 0.044715 * h * h * h)))
+        return h / (1.0 + jnp.exp(-_two_u(h)))
     return nn.gelu_tanh(h)
 
 
@@ -111,15 +116,18 @@ def gelu_fc2_pallas(h, w, b, *, bm=128, bn=128, bk=64, warps=4, stages=3, form="
 
 def mlp_pallas_fc2(p, x, *, interpret=False, **tile):
     """nn.mlp with fc1 XLA's GEMM (bias epilogue) and the GELU inside fc2's Pallas kernel: the hidden is written
-    once and read once, and no elementwise kernel runs between the GEMMs."""
+    once and read once, and no elementwise kernel runs between the GEMMs. fc2's weights are cast to x's dtype."""
     h = nn.dense(p["fc1"], x)
-    out = gelu_fc2_pallas(h.reshape(-1, h.shape[-1]), p["fc2"]["w"], p["fc2"]["b"], interpret=interpret, **tile)
+    w, b = (p["fc2"][k].astype(x.dtype) for k in ("w", "b"))
+    out = gelu_fc2_pallas(h.reshape(-1, h.shape[-1]), w, b, interpret=interpret, **tile)
     return out.reshape(*x.shape[:-1], out.shape[-1])
 
 
 def mlp_pallas_fc1(p, x, *, interpret=False, **tile):
-    """nn.mlp with fc1 + GELU in one Pallas kernel (rows flattened), fc2 XLA's GEMM."""
-    h = fc1_gelu_pallas(x.reshape(-1, x.shape[-1]), p["fc1"]["w"], p["fc1"]["b"], interpret=interpret, **tile)
+    """nn.mlp with fc1 + GELU in one Pallas kernel (rows flattened), fc2 XLA's GEMM. fc1's weights are cast to
+    x's dtype."""
+    w, b = (p["fc1"][k].astype(x.dtype) for k in ("w", "b"))
+    h = fc1_gelu_pallas(x.reshape(-1, x.shape[-1]), w, b, interpret=interpret, **tile)
     return nn.dense(p["fc2"], h.reshape(*x.shape[:-1], h.shape[-1]))
 
 
@@ -131,16 +139,16 @@ FC2_TILES = [(128, 256, 64, 8, 3, "tanh"), (128, 256, 64, 8, 3, "exp"), (64, 512
              (128, 128, 64, 4, 3, "exp"), (128, 512, 32, 8, 3, "exp")]
 
 
-def _tile_name(bm, bn, bk, w, st, form):
-    return f"{bm}x{bn}x{bk} w{w} s{st} {form}"
+def _tiled_variants(label, mlp, tiles):
+    """{"LABEL BMxBNxBK wW sS FORM": mlp with that tile} for each tile."""
+    return {f"{label} {bm}x{bn}x{bk} w{w} s{st} {form}": functools.partial(
+        mlp, bm=bm, bn=bn, bk=bk, warps=w, stages=st, form=form) for bm, bn, bk, w, st, form in tiles}
 
 
 VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm,
             "sigmoid form": gelu_sigmoid,
-            **{f"pallas fc1+GELU {_tile_name(*t)}": functools.partial(
-                mlp_pallas_fc1, **dict(zip(("bm", "bn", "bk", "warps", "stages", "form"), t))) for t in TILES},
-            **{f"pallas GELU+fc2 {_tile_name(*t)}": functools.partial(
-                mlp_pallas_fc2, **dict(zip(("bm", "bn", "bk", "warps", "stages", "form"), t))) for t in FC2_TILES}}
+            **_tiled_variants("pallas fc1+GELU", mlp_pallas_fc1, TILES),
+            **_tiled_variants("pallas GELU+fc2", mlp_pallas_fc2, FC2_TILES)}
 
 
 def main():

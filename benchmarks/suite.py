@@ -110,25 +110,19 @@ def _use_pallas_ffn(which):
     XLA's). Shapes that do not divide into the tile, and training with dropout, keep the original."""
     import jax
     import mlp_epilogue
-    from ditjax import dit_decoder, nn
+    from ditjax import dit_decoder
     original = dit_decoder.ffn
     interpret = jax.default_backend() != "gpu"  # Pallas' interpreter off the GPU (the CPU test)
     t = PALLAS_FFN_TILES[which]
-    tiled = "linear1" if which == "pallas_fc1" else "linear2"
+    tiled, mlp = (("linear1", mlp_epilogue.mlp_pallas_fc1) if which == "pallas_fc1" else
+                  ("linear2", mlp_epilogue.mlp_pallas_fc2))
 
     def ffn(params, x, *, rate, keys, train):
         rows = int(np.prod(x.shape[:-1]))
-        w, b = params[tiled]["w"], params[tiled]["b"]
-        if (train and rate) or rows % t["bm"] or w.shape[0] % t["bk"] or w.shape[1] % t["bn"]:
+        k_in, n_out = params[tiled]["w"].shape
+        if (train and rate) or rows % t["bm"] or k_in % t["bk"] or n_out % t["bn"]:
             return original(params, x, rate=rate, keys=keys, train=train)
-        flat = x.reshape(rows, x.shape[-1])
-        if which == "pallas_fc1":
-            h = mlp_epilogue.fc1_gelu_pallas(flat, w.astype(x.dtype), b.astype(x.dtype), interpret=interpret, **t)
-            out = nn.dense(params["linear2"], h)
-        else:
-            out = mlp_epilogue.gelu_fc2_pallas(nn.dense(params["linear1"], flat), w.astype(x.dtype),
-                                               b.astype(x.dtype), interpret=interpret, **t)
-        return out.reshape(*x.shape[:-1], out.shape[-1])
+        return mlp({"fc1": params["linear1"], "fc2": params["linear2"]}, x, interpret=interpret, **t)
     dit_decoder.ffn = ffn
 
 

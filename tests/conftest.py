@@ -1,5 +1,6 @@
 """Test-session settings: a persistent XLA compilation cache, so identical programs compile once per machine."""
 
+import collections
 import os
 import tempfile
 
@@ -28,8 +29,6 @@ LONGEST_FILES = ("test_aloha_tasks.py", "test_rollout.py", "test_evaluate_cli.py
 def pytest_collection_modifyitems(config, items):
     """The longest files first, then the others with the most tests first (xdist's own heuristic); each file's
     tests keep their order."""
-    per_file = {}
-    for item in items:
-        per_file[item.path.name] = per_file.get(item.path.name, 0) + 1
+    per_file = collections.Counter(item.path.name for item in items)
     rank = {name: i for i, name in enumerate(LONGEST_FILES)}
     items.sort(key=lambda item: (rank.get(item.path.name, len(rank)), -per_file[item.path.name]))

@@ -200,6 +200,8 @@ def test_suite_gelu_and_pallas_ffn_variants_compute_the_same_ffn(monkeypatch):
     assert nn.gelu_tanh is not tanh_gelu
     grid = jax.numpy.linspace(-12.0, 12.0, 4001)
     np.testing.assert_allclose(nn.gelu_tanh(grid), tanh_gelu(grid), rtol=1e-5, atol=1e-6)
+    got16 = nn.gelu_tanh(grid.astype(jax.numpy.bfloat16)).astype(jax.numpy.float32)  # bf16: within its rounding
+    np.testing.assert_allclose(got16, tanh_gelu(grid), rtol=2 ** -6, atol=2 ** -7)
     np.testing.assert_allclose(original(params, x, rate=0.0, keys=keys, train=False), ref, atol=2e-5)
     monkeypatch.setattr(nn, "gelu_tanh", tanh_gelu)
     for variant, kernel in (("pallas_fc1", "fc1_gelu_pallas"), ("pallas_fc2", "gelu_fc2_pallas")):
