@@ -199,7 +199,7 @@ def plot_success_by_step(path, curves_ST: np.ndarray, names: list[str], *, title
 
 
 def format_table(task: str, summary: dict) -> str:
-    lines = [f"| task | run | success | 95% Wilson | episodes |", "| --- | --- | --- | --- | --- |"]
+    lines = ["| task | run | success | 95% Wilson | episodes |", "| --- | --- | --- | --- | --- |"]
     for r in summary["per_seed"]:
         lo, hi = r["wilson95"]
         lines.append(f"| {task} | {r['run']} | {100 * r['success']:.1f}% | [{100 * lo:.1f}, {100 * hi:.1f}] "

@@ -25,10 +25,7 @@ def make(name: str, cameras: tuple | None = None, image_size=(128, 128)) -> Env:
             raise ImportError(
                 f"cameras {cameras} need envs.render (make_renderer), which could not be imported "
                 f"({err}); pass cameras=() for state-only observations") from err
-
-        def factory(mj_model, cams, height, width):
-            return render.make_renderer(mj_model, cams, height, width)
-
+        factory = render.make_renderer   # (mj_model, cameras, height, width) -> renderer
     return _REGISTRY[name](cameras=cameras, image_size=image_size, renderer_factory=factory)
 
 

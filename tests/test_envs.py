@@ -122,7 +122,7 @@ def test_reset_ranges_and_zero_success(task):
 
 
 def test_objects_rest_on_table(task):
-    env, state = task["env"], task["settled"]
+    state = task["settled"]
     adr = 16
     obj = np.asarray(state.data.qpos[:, adr:])
     # Spawned resting: after settling the objects have barely moved.

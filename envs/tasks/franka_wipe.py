@@ -86,7 +86,6 @@ class FrankaWipe(franka.FrankaEnv):
 
     def _evaluate(self, data):
         inside = self.debris_in(data)
-        frac = jnp.mean(inside.astype(jnp.float32))
         sponge, _ = self.sponge_pose(data)
         grasped = self.grasping(data, self.sponge_geom)
         on_table = grasped & (sponge[2] < SPONGE_HALF[2] + 0.005)
