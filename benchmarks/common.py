@@ -62,7 +62,8 @@ def jaxpr_flops(fn, *args) -> float:
 
     Backend independent (XLA's GPU cost analysis does not see cuBLAS/cuDNN calls) and nothing runs. A grad
     inside fn appears as explicit transposed dots/convs, so a training step counts forward + backward. scan
-    bodies count `length` times, cond the costliest branch, while bodies once; elementwise work is ignored.
+    bodies count `length` times, a Pallas kernel's body once per program of its grid, cond the costliest
+    branch, while bodies once; elementwise work is ignored.
     """
     import jax
     return float(_jaxpr_flops(jax.make_jaxpr(fn)(*args).jaxpr))
@@ -113,6 +114,8 @@ def _jaxpr_flops(jaxpr) -> int:
             counts = [_jaxpr_flops(j) for j in subs]
             if name == "scan":
                 total += e.params["length"] * sum(counts)
+            elif name == "pallas_call":   # the kernel's body is one program of its grid
+                total += math.prod(e.params["grid_mapping"].grid) * sum(counts)
             elif name == "cond":
                 total += max(counts)
             else:

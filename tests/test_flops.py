@@ -36,6 +36,15 @@ def test_matmul_conv_scan_cond_and_grad_counts():
     assert jaxpr_flops(jax.grad(lambda x, y: (x @ y).sum(), argnums=(0, 1)), a, b) == 3 * (2 * 4 * 8 * 16)
 
 
+def test_pallas_kernel_counts_once_per_grid_program():
+    """A tiled Pallas GEMM counts the whole product, not one tile's (the suite's Pallas FFN rows)."""
+    import mlp_epilogue
+    x, w, b = jnp.ones((256, 128)), jnp.ones((128, 256)), jnp.zeros((256,))
+    for bm, bn in ((128, 128), (64, 256)):
+        tiled = lambda x, w, b: mlp_epilogue.gelu_fc2_pallas(x, w, b, bm=bm, bn=bn, bk=64, interpret=True)
+        assert jaxpr_flops(tiled, x, w, b) == 2 * 256 * 128 * 256
+
+
 def test_kernel_profile_helpers():
     # overlapping kernels on two streams count once; gaps do not count
     assert busy_time([(0, 10), (5, 12), (20, 25), (21, 22)]) == 17
