@@ -65,9 +65,11 @@ def report(runs: dict, preset: str, steps: int, batch: int, floor_seed: int | No
     if floor_seed is not None:
         floor = compare(runs["f32"], runs[f"f32_seed{floor_seed}"])
         worst_floor = max(abs(r["gap"]) for r in floor[1:])
+        inside = "inside" if worst <= worst_floor else "outside"
         lines += ["", f"Noise floor, f32 at seed {floor_seed} against seed 0: worst gap after the first window "
-                  f"{100 * worst_floor:.2f}%", "", f"| steps | f32 seed 0 | f32 seed {floor_seed} | gap |",
-                  "| --- | --- | --- | --- |"]
+                  f"{100 * worst_floor:.2f}%. The bf16 gap ({100 * worst:.2f}%) is {inside} f32's own run-to-run "
+                  "spread (the verdict above stays the tolerance's)", "",
+                  f"| steps | f32 seed 0 | f32 seed {floor_seed} | gap |", "| --- | --- | --- | --- |"]
         lines += _rows(floor)
     return "\n".join(lines) + "\n", verdict
 

@@ -106,9 +106,13 @@ def test_bf16_agreement_report_judges_windows_after_the_first_and_adds_the_noise
     assert verdict == "pass" and "worst gap after the first window 4.00%" in text
     assert "| 51-60 | 1.0000 | 1.0400 | +4.00% |" in text
     assert "Noise floor, f32 at seed 1 against seed 0: worst gap after the first window 10.00%" in text
+    assert "The bf16 gap (4.00%) is inside f32's own run-to-run spread" in text
     bf16[20:30, 1] = 0.94                 # -6% in window 3: over the 5% tolerance
     text, verdict = bf16_agreement.report({"f32": f32, "bf16": bf16}, "tiny", 100, 2)
     assert verdict == "fail" and "6.00%" in text and "Noise floor" not in text
+    floor[90:, 1] = 0.97                  # a floor of 3%: the 6% bf16 gap is outside it, and still fails
+    text, verdict = bf16_agreement.report({"f32": f32, "bf16": bf16, "f32_seed1": floor}, "tiny", 100, 2, floor_seed=1)
+    assert verdict == "fail" and "The bf16 gap (6.00%) is outside f32's own run-to-run spread" in text
 
 
 def test_bf16_agreement_reuses_finished_runs_and_trains_only_the_rest(tmp_path, monkeypatch):
