@@ -119,10 +119,13 @@ def run(cases: list[Case], *, log_dir: Path, max_parallel: int = 6, mem_budget: 
 
     deadline: a time.monotonic() value after which no new wave starts (its cases are reported as skipped).
     end: a time.monotonic() value by which the timing should be over (the device call's own limit): a wave's
-    setup then waits at most until `end` minus `reserve_s` per case of the wave (and never past setup_timeout).
+    setup then waits at most until `end` minus `reserve_s` per case of the wave (and never past setup_timeout,
+    which may be infinite only when `end` is given).
     on_result(result): called after each case, e.g. to rewrite the tables so a killed call keeps them.
     hold: while this file exists (at most hold_max_s), timing waits: other GPU work of the call is running.
     """
+    if end is None and setup_timeout == float("inf"):
+        raise ValueError("harness.run: an infinite setup_timeout needs an end")
     log_dir.mkdir(parents=True, exist_ok=True)
     results = []
     for wave in waves(cases, max_parallel, mem_budget):

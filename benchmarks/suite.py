@@ -907,8 +907,12 @@ def select(todo, patterns):
     return [c for c in todo if c.name == "peak" or any(fnmatch.fnmatch(c.name, pat) for pat in patterns)]
 
 
+DEFAULT_SETUP_TIMEOUT_S = 240.0   # a wave's compilation, when the call's end is not given
+
+
 def run_suite(groups, out: Path, *, reference=None, task="aloha_transfer_cube", rollout_steps=20, scale=FULL,
-              patterns=None, parallel=10, mem_budget=0.95, setup_timeout=240.0, budget_s=480.0, hold=None,
+              patterns=None, parallel=10, mem_budget=0.95, setup_timeout=DEFAULT_SETUP_TIMEOUT_S, budget_s=480.0,
+              hold=None,
               end_s=None):
     """Build the cases of `groups` (filtered by glob `patterns`), run them, keep the tables in `out`."""
     out.mkdir(parents=True, exist_ok=True)
@@ -939,7 +943,9 @@ def add_harness_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--budget-s", type=float, default=480, help="start no new wave after this many seconds")
     p.add_argument("--parallel", type=int, default=10, help="cases compiled at once")
     p.add_argument("--mem-budget", type=float, default=0.95, help="sum of the wave's device-memory fractions")
-    p.add_argument("--setup-timeout", type=float, default=240)
+    p.add_argument("--setup-timeout", type=float, default=None,
+                   help=f"seconds a wave's compilation may take (default: as long as --end-s allows, else "
+                        f"{DEFAULT_SETUP_TIMEOUT_S:.0f})")
     p.add_argument("--end-s", type=float, default=None,
                    help="timing should be over this many seconds after the start (the device call's limit): "
                         "setup then waits as long as that allows, keeping 20 s per case for timing")
@@ -948,7 +954,13 @@ def add_harness_args(p: argparse.ArgumentParser) -> None:
 
 
 def harness_kwargs(a) -> dict:
-    return dict(parallel=a.parallel, mem_budget=a.mem_budget, setup_timeout=a.setup_timeout, budget_s=a.budget_s,
+    """run_suite's keywords from the parsed harness arguments. With --end-s and no --setup-timeout a wave's
+    compilation may take whatever the call's end leaves (a fixed cap lost two rows of the twenty-sixth session
+    with 130 s of the call unused)."""
+    setup = a.setup_timeout
+    if setup is None:
+        setup = float("inf") if a.end_s is not None else DEFAULT_SETUP_TIMEOUT_S
+    return dict(parallel=a.parallel, mem_budget=a.mem_budget, setup_timeout=setup, budget_s=a.budget_s,
                 hold=a.hold_file, end_s=a.end_s)
 
 

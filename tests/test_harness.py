@@ -55,6 +55,21 @@ def test_end_of_call_cuts_the_setup_wait_and_keeps_time_for_timing(tmp_path):
     assert took < 8.0
 
 
+def test_the_suite_lets_setup_run_to_the_calls_end_unless_a_setup_timeout_is_given(tmp_path):
+    import argparse
+    import suite
+    p = argparse.ArgumentParser()
+    suite.add_harness_args(p)
+    assert suite.harness_kwargs(p.parse_args(["--end-s", "380"]))["setup_timeout"] == float("inf")
+    assert suite.harness_kwargs(p.parse_args([]))["setup_timeout"] == suite.DEFAULT_SETUP_TIMEOUT_S
+    assert suite.harness_kwargs(p.parse_args(["--end-s", "380", "--setup-timeout", "90"]))["setup_timeout"] == 90
+    with pytest.raises(ValueError, match="needs an end"):
+        harness.run(_cases(tmp_path, [0.1]), log_dir=tmp_path / "logs", setup_timeout=float("inf"))
+    res = harness.run(_cases(tmp_path, [0.2]), log_dir=tmp_path / "logs", setup_timeout=float("inf"),
+                      end=time.monotonic() + 30.0, reserve_s=1.0)
+    assert "error" not in res[0]
+
+
 def test_a_worker_that_fails_in_setup_is_reported_as_such(tmp_path):
     cases = _cases(tmp_path, [0.1, 0.1])
     cases[1].spec["fail"] = True
