@@ -1,6 +1,6 @@
 """Does XLA fold the MLP's tanh-GELU into the cuBLASLt GEMM on the GPU, and what does it save? (JAX only)
 
-    python benchmarks/mlp_epilogue.py --out DIR [--rows 102400] [--iters 50]
+    python benchmarks/mlp_epilogue.py --out DIR [--rows 102400] [--iters 50] [--only PATTERN...] [--dump-hlo DIR]
 
 The 1,024-world policy query spends 19 ms of its 236 ms (H100, twenty-third session) in one elementwise kernel per
 decoder layer and DDIM step: the tanh-GELU of the [102400, 2048] MLP hidden, read and written once more after
@@ -18,7 +18,9 @@ warps, pipeline stages). Off a GPU they run in Pallas' interpreter (`--interpret
 from __future__ import annotations
 
 import argparse
+import fnmatch
 import functools
+import os
 import re
 import tempfile
 from pathlib import Path
@@ -38,6 +40,12 @@ def gelu_f32_gemm(p, x):
     """fc1 accumulated to and returned in f32, GELU in f32 (no converts inside the pattern), then bf16."""
     h = jnp.dot(x, p["fc1"]["w"], preferred_element_type=jnp.float32) + p["fc1"]["b"].astype(jnp.float32)
     return nn.dense(p["fc2"], nn.gelu_tanh(h).astype(x.dtype))
+
+
+def gelu_f32_throughout(p, x):
+    """The MLP in f32 (inputs and weights cast, jax.nn.gelu's graph on an f32 GEMM), then bf16: whether XLA's
+    rewriter folds the GELU when neither bf16 nor a convert is anywhere near its pattern."""
+    return nn.mlp(nn.cast_tree(p, jnp.float32), x.astype(jnp.float32)).astype(x.dtype)
 
 
 def _two_u(h):
@@ -145,19 +153,29 @@ def _tiled_variants(label, mlp, tiles):
         mlp, bm=bm, bn=bn, bk=bk, warps=w, stages=st, form=form) for bm, bn, bk, w, st, form in tiles}
 
 
-VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm,
+VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm, "f32 throughout": gelu_f32_throughout,
             "sigmoid form": gelu_sigmoid,
             **_tiled_variants("pallas fc1+GELU", mlp_pallas_fc1, TILES),
             **_tiled_variants("pallas GELU+fc2", mlp_pallas_fc2, FC2_TILES)}
 
 
-def main():
+def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, required=True)
     ap.add_argument("--rows", type=int, default=102400, help="tokens: 1,024 worlds x 100 actions by default")
     ap.add_argument("--iters", type=int, default=50)
     ap.add_argument("--interpret", action="store_true", help="Pallas variants in the interpreter (no GPU)")
-    a = ap.parse_args()
+    ap.add_argument("--only", nargs="+", default=None, help="variants to run (glob patterns on their names)")
+    ap.add_argument("--dump-hlo", type=Path, default=None,
+                    help="also dump each program's HLO into this folder, before and after XLA's GEMM rewriter "
+                         "(the graph its GELU pattern is matched on)")
+    a = ap.parse_args(argv)
+    if a.dump_hlo is not None:   # read when the backend starts, which the first array below does
+        os.environ["XLA_FLAGS"] = (os.environ.get("XLA_FLAGS", "") + f" --xla_dump_to={a.dump_hlo}"
+                                   " --xla_dump_hlo_pass_re=gemm-rewriter").strip()
+    variants = {n: f for n, f in VARIANTS.items() if a.only is None or any(fnmatch.fnmatch(n, q) for q in a.only)}
+    if not variants:
+        raise SystemExit(f"--only {' '.join(a.only)}: no such variant; there are: {', '.join(VARIANTS)}")
     a.out.mkdir(parents=True, exist_ok=True)
     p32 = nn.mlp_init(jax.random.key(0), D, FFN)
     p = nn.cast_tree(p32, jnp.bfloat16)
@@ -165,7 +183,7 @@ def main():
     x = x32.astype(jnp.bfloat16)
     ref = np.asarray(jax.jit(nn.mlp)(p32, x32))
     rows = []
-    for name, fn in VARIANTS.items():
+    for name, fn in variants.items():
         if a.interpret and name.startswith("pallas"):
             fn = functools.partial(fn, interpret=True)
         f = jax.jit(fn)

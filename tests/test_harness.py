@@ -235,3 +235,20 @@ def test_suite_gelu_and_pallas_ffn_variants_compute_the_same_ffn(monkeypatch):
     assert names["roll_query_1024_gelu_sigmoid"]["gelu"] == "sigmoid"
     assert names["roll_query_1024_pallas_fc1"]["ffn"] == "pallas_fc1"
     assert names["roll_query_1024_pallas_fc2"]["ffn"] == "pallas_fc2"
+
+
+def test_mlp_epilogue_runs_chosen_variants_and_dumps_their_hlo(tmp_path):
+    """`--only` picks variants by pattern (an unknown one is refused with the list); `--dump-hlo` hands XLA a dump
+    folder before the backend starts (a subprocess: the flag must not leak into this one)."""
+    import subprocess
+    script = str(Path(__file__).resolve().parents[1] / "benchmarks" / "mlp_epilogue.py")
+    run = subprocess.run([sys.executable, script, "--out", str(tmp_path / "out"), "--rows", "128", "--iters", "1",
+                          "--only", "f32 t*", "--dump-hlo", str(tmp_path / "hlo")], capture_output=True, text=True,
+                         timeout=300)
+    assert run.returncode == 0, run.stderr[-2000:]
+    table = (tmp_path / "out" / "mlp_epilogue.md").read_text()
+    assert "| f32 throughout |" in table and "bf16 (ditjax)" not in table and "pallas" not in table
+    assert any(p.name.endswith("before_optimizations.txt") for p in (tmp_path / "hlo").iterdir())
+    bad = subprocess.run([sys.executable, script, "--out", str(tmp_path / "o2"), "--only", "nothing*"],
+                         capture_output=True, text=True, timeout=300)
+    assert bad.returncode != 0 and "no such variant" in bad.stderr and "f32 throughout" in bad.stderr
