@@ -912,8 +912,7 @@ DEFAULT_SETUP_TIMEOUT_S = 240.0   # a wave's compilation, when the call's end is
 
 def run_suite(groups, out: Path, *, reference=None, task="aloha_transfer_cube", rollout_steps=20, scale=FULL,
               patterns=None, parallel=10, mem_budget=0.95, setup_timeout=DEFAULT_SETUP_TIMEOUT_S, budget_s=480.0,
-              hold=None,
-              end_s=None):
+              hold=None, end_s=None):
     """Build the cases of `groups` (filtered by glob `patterns`), run them, keep the tables in `out`."""
     out.mkdir(parents=True, exist_ok=True)
     os.environ["SUITE_HLO_DIR"] = str(out / "hlo")  # read by the workers of cases with dump_hlo (_dump_hlo)
