@@ -44,7 +44,7 @@ def time_back_to_back(fn, n: int, warmup: int = 3, sync=None, blocks: int = 3) -
     out = None
     for _ in range(warmup):
         out = fn()
-    if sync:
+    if sync and out is not None:
         sync(out)
     per_call = []
     for _ in range(blocks):
@@ -123,15 +123,26 @@ def _jaxpr_flops(jaxpr) -> int:
     return total
 
 
-def jax_bf16_matmul_tflops(n: int = 8192, iters: int = 20) -> float:
-    """Measured dense bf16 matmul rate of the current device (TFLOP/s), the denominator of MFU."""
+def jax_bf16_matmul_tflops(n: int = 8192, iters: int = 20, warmup_s: float = 1.0, blocks: int = 5) -> float:
+    """Measured dense bf16 matmul rate of the current device (TFLOP/s), the denominator of MFU and of the
+    rollout's fraction of peak: the best of `blocks` blocks of `iters` back-to-back [n, n] matmuls, one sync per
+    block, after `warmup_s` seconds of the same matmuls. Timing every call alone, after three warm-up calls,
+    read 509-612 TFLOP/s on one H100 within one session (twenty-sixth): the host's sync between calls, and
+    clocks that had not yet risen after idle, were in the number."""
     import jax
     import jax.numpy as jnp
     a = jax.random.normal(jax.random.PRNGKey(0), (n, n), jnp.bfloat16)
     b = jax.random.normal(jax.random.PRNGKey(1), (n, n), jnp.bfloat16)
     f = jax.jit(lambda x, y: x @ y)
-    t = time_calls(lambda: f(a, b), iters, warmup=3, sync=lambda o: o.block_until_ready())
-    return 2 * n ** 3 / float(np.median(t)) / 1e12
+    f(a, b).block_until_ready()
+    t_end = time.perf_counter() + warmup_s
+    while time.perf_counter() < t_end:
+        f(a, b).block_until_ready()
+    best = float("inf")
+    for _ in range(blocks):
+        best = min(best, time_back_to_back(lambda: f(a, b), iters, warmup=0, sync=lambda o: o.block_until_ready(),
+                                           blocks=1))
+    return 2 * n ** 3 / best / 1e12
 
 
 def stub_reference_imports() -> None:

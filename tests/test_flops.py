@@ -36,6 +36,17 @@ def test_matmul_conv_scan_cond_and_grad_counts():
     assert jaxpr_flops(jax.grad(lambda x, y: (x @ y).sum(), argnums=(0, 1)), a, b) == 3 * (2 * 4 * 8 * 16)
 
 
+def test_matmul_peak_is_a_positive_rate_from_back_to_back_blocks(monkeypatch):
+    """The peak's denominator: the best block of back-to-back matmuls, after a warm-up (tiny on the CPU)."""
+    import common
+    calls = []
+    real = common.time_back_to_back
+    monkeypatch.setattr(common, "time_back_to_back", lambda *a, **k: calls.append(k) or real(*a, **k))
+    rate = common.jax_bf16_matmul_tflops(n=64, iters=3, warmup_s=0.01, blocks=4)
+    assert np.isfinite(rate) and rate > 0
+    assert len(calls) == 4 and all(k["blocks"] == 1 and k["warmup"] == 0 for k in calls)
+
+
 def test_pallas_kernel_counts_once_per_grid_program():
     """A tiled Pallas GEMM counts the whole product, not one tile's (the suite's Pallas FFN rows)."""
     import mlp_epilogue
