@@ -1,4 +1,5 @@
-"""Command line: ``python -m ditjax.data inspect DIR`` and ``python -m ditjax.data import-ros2 BAG ... --out DIR``."""
+"""Command line: ``python -m ditjax.data inspect DIR``, ``python -m ditjax.data import-ros2 BAG ... --out DIR`` and
+``python -m ditjax.data import-act EPISODES ... --out DIR`` (ACT / ALOHA HDF5)."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import pathlib
 import sys
 
 from ditjax.data.episode import EpisodeError, episode_path, episode_paths, read_episode, read_episode_info, write_episode
+from ditjax.data.act_hdf5 import ACT_FPS, act_episode_files, read_act_episode
 from ditjax.data.ros2 import TopicMap, import_bag
 
 
@@ -69,8 +71,23 @@ def main(argv=None) -> int:
     p_import.add_argument("--image-size", type=_image_size, default=None, help="resize frames, e.g. 240x320")
     p_import.add_argument("--start-index", type=int, default=0, help="number of the first episode file")
     p_import.add_argument("--jpeg-quality", type=int, default=95)
+    p_act = sub.add_parser("import-act", help="convert ACT / ALOHA HDF5 episodes (episode_<i>.hdf5; needs h5py)")
+    p_act.add_argument("episodes", nargs="+", help=".hdf5 files or folders of them (natural order)")
+    p_act.add_argument("--out", required=True, help="dataset folder to write episode_NNNNNN.mcap into")
+    p_act.add_argument("--camera", action="append", metavar="NAME[=NEW]", default=None,
+                       help="keep this camera (renamed NEW); repeat for each; default every colour camera")
+    p_act.add_argument("--fps", type=float, default=ACT_FPS)
+    p_act.add_argument("--task", default="")
+    p_act.add_argument("--instruction", default="")
+    p_act.add_argument("--robot", default="aloha")
+    p_act.add_argument("--success", type=float, default=1.0)
+    p_act.add_argument("--image-size", type=_image_size, default=None, help="resize frames, e.g. 240x320")
+    p_act.add_argument("--start-index", type=int, default=0, help="number of the first episode file")
+    p_act.add_argument("--jpeg-quality", type=int, default=95)
     args = parser.parse_args(argv)
 
+    if args.command == "import-act":
+        return _import_act(args)
     if args.command == "inspect":
         try:
             return 1 if inspect(args.dir, check=args.check) else 0
@@ -92,6 +109,27 @@ def main(argv=None) -> int:
         path = episode_path(pathlib.Path(args.out), args.start_index + i)
         write_episode(path, ep, jpeg_quality=args.jpeg_quality)
         print(f"{bag} -> {path} ({ep.num_steps} steps, cameras {list(ep.images)})")
+    return 0
+
+
+def _import_act(args) -> int:
+    cameras = None
+    if args.camera:
+        cameras = {}
+        for spec in args.camera:
+            name, _, new = spec.partition("=")
+            cameras[name] = new or name
+    try:
+        files = act_episode_files(args.episodes)
+        for i, f in enumerate(files):
+            ep = read_act_episode(f, cameras=cameras, image_size=args.image_size, fps=args.fps, task=args.task,
+                                  instruction=args.instruction, robot=args.robot, success=args.success)
+            path = episode_path(pathlib.Path(args.out), args.start_index + i)
+            write_episode(path, ep, jpeg_quality=args.jpeg_quality)
+            print(f"{f} -> {path} ({ep.num_steps} steps, cameras {list(ep.images)})")
+    except (EpisodeError, ImportError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 1 if isinstance(e, EpisodeError) else 2
     return 0
 
 

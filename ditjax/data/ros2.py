@@ -250,7 +250,8 @@ class TopicMap:
                    action_joints=tuple(action_joints) if action_joints else None)
 
 
-def _natural_key(path: pathlib.Path) -> list:
+def natural_key(path: pathlib.Path) -> list:
+    """Sort key of file names with their numbers compared as numbers (rec_2 before rec_10)."""
     return [(0, int(t), "") if t.isdigit() else (1, 0, t) for t in re.split(r"(\d+)", path.name)]
 
 
@@ -258,7 +259,7 @@ def bag_files(bag) -> list[pathlib.Path]:
     """The MCAP files of a bag: the file itself, or the *.mcap files of a bag folder in split order (numbers in
     names compared as numbers: `rec_2.mcap` before `rec_10.mcap`, as ROS 2 numbers its splits)."""
     bag = pathlib.Path(bag)
-    files = sorted(bag.glob("*.mcap"), key=_natural_key) if bag.is_dir() else [bag]
+    files = sorted(bag.glob("*.mcap"), key=natural_key) if bag.is_dir() else [bag]
     if not files or not all(f.is_file() for f in files):
         raise EpisodeError(f"{bag}: no ROS 2 bag MCAP file found there")
     return files
