@@ -49,6 +49,17 @@ def _image_size(text):
     return (int(h), int(w or h))
 
 
+def _add_episode_args(p: argparse.ArgumentParser, *, robot: str) -> None:
+    """The importers' shared flags: the written episodes' metadata, frame size, numbering and JPEG quality."""
+    p.add_argument("--task", default="")
+    p.add_argument("--instruction", default="")
+    p.add_argument("--robot", default=robot)
+    p.add_argument("--success", type=float, default=1.0)
+    p.add_argument("--image-size", type=_image_size, default=None, help="resize frames, e.g. 240x320")
+    p.add_argument("--start-index", type=int, default=0, help="number of the first episode file")
+    p.add_argument("--jpeg-quality", type=int, default=95)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m ditjax.data", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -64,26 +75,14 @@ def main(argv=None) -> int:
     p_import.add_argument("--proprio-joints", help="comma-separated joint names to keep for proprio, in order")
     p_import.add_argument("--action-joints", help="comma-separated joint names to keep for actions, in order")
     p_import.add_argument("--fps", type=float, required=True, help="control rate to resample to")
-    p_import.add_argument("--task", default="")
-    p_import.add_argument("--instruction", default="")
-    p_import.add_argument("--robot", default="")
-    p_import.add_argument("--success", type=float, default=1.0)
-    p_import.add_argument("--image-size", type=_image_size, default=None, help="resize frames, e.g. 240x320")
-    p_import.add_argument("--start-index", type=int, default=0, help="number of the first episode file")
-    p_import.add_argument("--jpeg-quality", type=int, default=95)
+    _add_episode_args(p_import, robot="")
     p_act = sub.add_parser("import-act", help="convert ACT / ALOHA HDF5 episodes (episode_<i>.hdf5; needs h5py)")
     p_act.add_argument("episodes", nargs="+", help=".hdf5 files or folders of them (natural order)")
     p_act.add_argument("--out", required=True, help="dataset folder to write episode_NNNNNN.mcap into")
     p_act.add_argument("--camera", action="append", metavar="NAME[=NEW]", default=None,
                        help="keep this camera (renamed NEW); repeat for each; default every colour camera")
     p_act.add_argument("--fps", type=float, default=ACT_FPS)
-    p_act.add_argument("--task", default="")
-    p_act.add_argument("--instruction", default="")
-    p_act.add_argument("--robot", default="aloha")
-    p_act.add_argument("--success", type=float, default=1.0)
-    p_act.add_argument("--image-size", type=_image_size, default=None, help="resize frames, e.g. 240x320")
-    p_act.add_argument("--start-index", type=int, default=0, help="number of the first episode file")
-    p_act.add_argument("--jpeg-quality", type=int, default=95)
+    _add_episode_args(p_act, robot="aloha")
     args = parser.parse_args(argv)
 
     if args.command == "import-act":
