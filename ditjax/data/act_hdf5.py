@@ -8,8 +8,9 @@ recorder write them):
 - `/action` [T, A]: the actions (ALOHA: 14, in the same convention);
 - `/observations/images/<camera>`: uint8 [T, H, W, 3] RGB, or with `compress` each frame's JPEG bytes,
   zero-padded to the longest, [T, max_bytes], with their lengths in `/compress_len` [cameras, T], a row per
-  colour camera in the image group's (name) order. Those JPEGs were encoded from RGB arrays by OpenCV (which takes them as BGR), so their red and
-  blue are swapped; decoding swaps them back. Depth cameras (`*_depth`) are skipped.
+  colour camera in the image group's (name) order. Those JPEGs were encoded from RGB arrays by OpenCV (which
+  takes them as BGR), so their red and blue are swapped; decoding swaps them back. Depth cameras (`*_depth`)
+  are skipped.
 ACT records at 50 Hz. Episodes carry no success flag, so `success` is what the caller says (default 1).
 h5py reads the files; it is optional (`pip install h5py`), needed only here.
 """
@@ -60,24 +61,29 @@ def _dataset(root, key: str, path) -> np.ndarray:
     return np.asarray(root[key][()])
 
 
-def _frames(root, cam: str, index: int, compressed: bool, lengths, path) -> np.ndarray:
-    data = np.asarray(root[f"/observations/images/{cam}"][()])
+def _frames(root, cam: str, index: int, compressed: bool, lengths, path, image_size) -> np.ndarray:
+    """One camera's frames, read (and resized to image_size) a frame at a time, so that only the resized
+    stack is held in memory: a real ALOHA episode is 4 cameras x 1,000+ frames at 480x640."""
+    data = root[f"/observations/images/{cam}"]
     if not compressed:
         if data.ndim != 4 or data.shape[-1] != 3 or data.dtype != np.uint8:
             raise EpisodeError(f"{path}: camera {cam}: expected uint8 [T, H, W, 3] frames, got {data.dtype} "
                                f"{list(data.shape)} (a compressed file needs the root attribute compress=True)")
-        return data
-    if data.ndim != 2 or data.dtype != np.uint8:
+    elif data.ndim != 2 or data.dtype != np.uint8:
         raise EpisodeError(f"{path}: camera {cam}: compressed frames must be uint8 [T, bytes], got {data.dtype} "
                            f"{list(data.shape)}")
-    frames = []
-    for t, row in enumerate(data):
-        n = int(lengths[index, t]) if lengths is not None else len(row)
-        rgb = codec_lib.decode(row[:n].tobytes())
-        if rgb is None:
-            raise EpisodeError(f"{path}: camera {cam} frame {t}: the JPEG bytes do not decode")
-        frames.append(rgb[..., ::-1])   # OpenCV encoded the RGB array as if it were BGR
-    if len({f.shape for f in frames}) != 1:
+    frames, shapes = [], set()
+    for t in range(data.shape[0]):
+        rgb = np.asarray(data[t])
+        if compressed:
+            n = int(lengths[index, t]) if lengths is not None else len(rgb)
+            rgb = codec_lib.decode(rgb[:n].tobytes())
+            if rgb is None:
+                raise EpisodeError(f"{path}: camera {cam} frame {t}: the JPEG bytes do not decode")
+            rgb = rgb[..., ::-1]   # OpenCV encoded the RGB array as if it were BGR
+        shapes.add(rgb.shape)
+        frames.append(rgb if image_size is None else codec_lib.resize(rgb, image_size))
+    if len(shapes) != 1:
         raise EpisodeError(f"{path}: camera {cam}: frames change size")
     return np.stack(frames)
 
@@ -111,7 +117,7 @@ def read_act_episode(path, *, cameras=None, image_size=None, fps: float = ACT_FP
         lengths = np.asarray(root["/compress_len"][()]) if compressed and "/compress_len" in root else None
         if lengths is not None and lengths.shape[0] != len(colour):
             raise EpisodeError(f"{path}: /compress_len has {lengths.shape[0]} rows for {len(colour)} colour cameras")
-        images = {new: _frames(root, cam, colour.index(cam), compressed, lengths, path)
+        images = {new: _frames(root, cam, colour.index(cam), compressed, lengths, path, image_size)
                   for cam, new in chosen.items()}
         sim = bool(root.attrs.get("sim", False))
     if qpos.ndim != 2 or action.ndim != 2:
@@ -119,8 +125,6 @@ def read_act_episode(path, *, cameras=None, image_size=None, fps: float = ACT_FP
     steps = {"qpos": len(qpos), "action": len(action), **{f"camera {c}": len(v) for c, v in images.items()}}
     if len(set(steps.values())) != 1:
         raise EpisodeError(f"{path}: streams of different lengths {steps}")
-    if image_size is not None:
-        images = {c: np.stack([codec_lib.resize(f, image_size) for f in v]) for c, v in images.items()}
     return Episode(images=images, proprio=qpos.astype(np.float32), actions=action.astype(np.float32), task=task,
                    instruction=instruction, fps=float(fps), robot=robot, success=float(success),
                    extra={"source": "act_hdf5", "file": str(path), "sim": sim, "compressed": compressed,
