@@ -48,6 +48,19 @@ def gelu_f32_throughout(p, x):
     return nn.mlp(nn.cast_tree(p, jnp.float32), x.astype(jnp.float32)).astype(x.dtype)
 
 
+def _probe(dtype, bias):
+    """The MLP as two plain 2D GEMMs in `dtype`, fc1's bias added or left out, `jax.nn.gelu` between them: the
+    simplest graph XLA's GELU pattern is written for. If even this gets no GELU epilogue, the rewriter is not
+    folding GELUs at all in this XLA, whatever form the model writes."""
+    def mlp(p, x):
+        q = nn.cast_tree(p, dtype)
+        h = x.astype(dtype) @ q["fc1"]["w"]
+        if bias:
+            h = h + q["fc1"]["b"]
+        return (jax.nn.gelu(h, approximate=True) @ q["fc2"]["w"] + q["fc2"]["b"]).astype(x.dtype)
+    return mlp
+
+
 def _two_u(h):
     """2u of the tanh-GELU, u = sqrt(2/pi) (h + 0.044715 h^3)."""
     return TWO_SQRT_2_OVER_PI * (h + 0.044715 * h * h * h)
@@ -155,6 +168,8 @@ def _tiled_variants(label, mlp, tiles):
 
 VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm, "f32 throughout": gelu_f32_throughout,
             "sigmoid form": gelu_sigmoid,
+            **{f"probe {jnp.dtype(t).name} 2D{' + bias' if b else ''}": _probe(t, b)
+               for t in (jnp.float32, jnp.bfloat16) for b in (False, True)},
             **_tiled_variants("pallas fc1+GELU", mlp_pallas_fc1, TILES),
             **_tiled_variants("pallas GELU+fc2", mlp_pallas_fc2, FC2_TILES)}
 
