@@ -174,6 +174,16 @@ VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm, "f32 thro
             **_tiled_variants("pallas GELU+fc2", mlp_pallas_fc2, FC2_TILES)}
 
 
+# XLA's Triton GEMM rewriter runs before its cuBLAS GEMM rewriter and wraps each dot (with its bias add) in a
+# `__triton_gemm` fusion, so the cuBLAS rewriter's GELU pattern never sees a dot; when autotuning then picks
+# cuBLAS for the fusion, only what is inside it (the bias) becomes an epilogue. Without Triton GEMMs the cuBLAS
+# rewriter sees the plain graph. Per-program compiler options, so a process keeps Triton GEMMs elsewhere.
+NO_TRITON_GEMM = {"xla_gpu_enable_triton_gemm": False}
+for _name in ("bf16 (ditjax)", "f32 GEMM output", "sigmoid form"):
+    VARIANTS[f"{_name}, no Triton GEMM"] = VARIANTS[_name]
+COMPILER_OPTIONS = {n: NO_TRITON_GEMM for n in VARIANTS if n.endswith(", no Triton GEMM")}
+
+
 def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--out", type=Path, required=True)
@@ -201,7 +211,7 @@ def main(argv=None):
     for name, fn in variants.items():
         if a.interpret and name.startswith("pallas"):
             fn = functools.partial(fn, interpret=True)
-        f = jax.jit(fn)
+        f = jax.jit(fn, compiler_options=COMPILER_OPTIONS.get(name))
         try:
             text = f.lower(p, x).compile().as_text()
         except Exception as e:  # a tile that does not fit (shared memory, registers) is a row, not a crash

@@ -629,6 +629,9 @@ SMOKE = dict(preset="tiny", image=32, batch=2, small_batch=2, small_image=32, la
 
 TRITON_ANY = {"XLA_FLAGS": "--xla_gpu_triton_gemm_any=true"}
 CUBLASLT = {"XLA_FLAGS": "--xla_gpu_enable_cublaslt=true"}
+# no Triton GEMM fusions: XLA's cuBLAS GEMM rewriter then sees the plain dots and can fold the MLP's GELU into a
+# BIAS_GELU epilogue (mlp_epilogue.py: the Triton rewriter, which runs first, wraps every dot in a fusion)
+NO_TRITON_GEMM = {"XLA_FLAGS": "--xla_gpu_enable_triton_gemm=false"}
 
 
 def cases(groups, ref, task, roll_steps, sc=FULL):
@@ -648,12 +651,17 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                 variant=variant, model=sc["model"], **kw), mem=mem or (0.03 if batch == 1 else 0.06), env=env or {})
     # Cases that both the train/latency groups and the profile group run, defined once.
     train_main = train_bf16("train_ours_bf16", profile=5)
+    train_no_triton = train_bf16("train_ours_bf16_no_triton_gemm", label=" (no Triton GEMMs)", env=NO_TRITON_GEMM,
+                                 profile=5)
     lat_b1 = {c.name: c for c in [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False),
                                   lat("lat_b1_default", 1, "bf16", "plan (default)", profile=20),
                                   lat("lat_b1_unroll", 1, "bf16", "plan + unroll", unroll=True),
                                   lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True),
                                   lat("lat_b1_precast", 1, "bf16", "plan, params cast to bf16 once (inference_params)",
                                       precast=True, profile=20),
+                                  lat("lat_b1_precast_no_triton_gemm", 1, "bf16", "plan, params cast once, no "
+                                      "Triton GEMMs (cuBLAS epilogues)", precast=True, env=NO_TRITON_GEMM,
+                                      profile=20),
                                   # each decoder block as four Pallas kernels (ditjax/fused_decoder.py)
                                   lat("lat_b1_precast_fused_blocks", 1, "bf16", "plan + params cast once + fused "
                                       "Pallas decoder blocks", precast=True, fused="blocks", profile=20),
@@ -670,7 +678,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                       "Pallas decoder and DDIM step + vmapped cameras", precast=True, fused=True,
                                       vmap_cameras=True, profile=20)]}
     if "train" in groups:
-        first += [train_main]
+        first += [train_main, train_no_triton]
         if ref:
             first += [C("train_ref_bf16_compile", me, dict(kind="train_ref", mode="bf16_compile", batch=sc["batch"],
                                                            reference=ref), mem=0.16),
@@ -823,9 +831,20 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         second.append(lat(f"roll_query_{n_query}_pallas_fc2", n_query, "bf16",
                           f"plan + GELU inside fc2's Pallas kernel, one rollout query of {n_query} worlds",
                           mem=0.3, iters=10, ffn="pallas_fc2", profile=3))
+        second.append(lat(f"roll_query_{n_query}_no_triton_gemm", n_query, "bf16",
+                          f"plan + no Triton GEMMs (cuBLAS's GELU epilogue), one rollout query of {n_query} worlds",
+                          mem=0.3, iters=10, env=NO_TRITON_GEMM, profile=3))
         second.append(lat(f"roll_query_{n_query}_cublaslt", n_query, "bf16",
                           f"plan + cuBLASLt epilogues, one rollout query of {n_query} worlds", mem=0.3, iters=10,
                           env=CUBLASLT, profile=3))
+        for q in (1, 10):  # the whole loop without Triton GEMMs (`evaluate.py --cublas-gemms`): physics and the
+            # renderer compile without them too, so this is the switch's whole effect, beside roll_policy_{n}_q{q}
+            second.append(C(f"roll_policy_{n_query}_q{q}_no_triton_gemm", me, dict(kind="rollout", modes=[
+                mode(f"physics+render+policy q={q}, no Triton GEMMs", n_query, mode="policy", q=q)]), mem=0.3,
+                env=NO_TRITON_GEMM))
+        second.append(C("roll_physics_no_triton_gemm", me, dict(kind="rollout", modes=[
+            mode("physics, no Triton GEMMs", n, mode="physics") for n in sc["physics_worlds"]]), mem=0.05,
+            env=NO_TRITON_GEMM))
         for q in (1, 10):  # the whole loop with XLA's attention, beside roll_policy_{n}_q{q} (auto: cuDNN)
             second.append(C(f"roll_policy_{n_query}_q{q}_xla", me, dict(kind="rollout", attention="xla", modes=[
                 mode(f"physics+render+policy q={q}, XLA attention", n_query, mode="policy", q=q)]), mem=0.3))

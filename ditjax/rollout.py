@@ -30,6 +30,15 @@ from ditjax.policy import PolicyConfig, inference_params
 
 ENSEMBLES = ("exp", "none")
 
+# XLA compiler options for a rollout (or any large-batch sampling program) on a GPU: no Triton GEMM fusions.
+# XLA's Triton GEMM pass runs before its cuBLAS GEMM pass and wraps each dot, with its bias add, in a fusion, so
+# the cuBLAS pass never sees the MLP's `dot -> bias -> tanh-GELU` and the GELU stays a separate read and write
+# of the [worlds x 100, 2048] hidden. Without the fusions cuBLAS takes the GELU as a BIAS_GELU epilogue. H100,
+# 2026-12-25: `dit_release`'s MLP at 102,400 rows 0.906 -> 0.641 ms of GPU time, one 1,024-world query
+# 185.3 -> 165.7 ms; batch-1 sampling 5.97 -> 7.80 ms (Triton's fusions suit small GEMMs). Not on by default:
+# the whole rollout (physics and renderer included) has not been timed with it. CPU and other backends ignore it.
+CUBLAS_GEMMS = {"xla_gpu_enable_triton_gemm": False}
+
 
 @jax.tree_util.register_dataclass
 @dataclasses.dataclass
@@ -214,17 +223,18 @@ def rollout_seeds(policy, params_stack, env, keys, *, stats_stack=None, **kwargs
     return jax.vmap(lambda p, s, k: rollout(policy, p, env, k, stats=s, **kwargs))(params_stack, stats_stack, keys_SB)
 
 
-def jit_over_devices(fn, n_args: int, *, keys_arg: int = -1, devices=None):
+def jit_over_devices(fn, n_args: int, *, keys_arg: int = -1, devices=None, compiler_options: dict | None = None):
     """`jax.jit(fn)` with the worlds split across devices: argument `keys_arg` (the per-world keys, worlds on
     its leading axis, which must divide by the device count) is sharded, every other argument replicated.
 
     Worlds never interact, so XLA partitions the whole rollout (physics, rendering, policy) by world with no
-    communication until the results are gathered. One device: a plain `jax.jit`.
+    communication until the results are gathered. One device: a plain `jax.jit`. `compiler_options` (XLA
+    debug options, e.g. `CUBLAS_GEMMS`) apply to this program only.
     """
     devices = jax.local_devices() if devices is None else list(devices)
     if len(devices) == 1:
-        return jax.jit(fn)
+        return jax.jit(fn, compiler_options=compiler_options)
     mesh = Mesh(np.asarray(devices), ("worlds",))
     shardings = [NamedSharding(mesh, P())] * n_args
     shardings[keys_arg] = NamedSharding(mesh, P("worlds"))
-    return jax.jit(fn, in_shardings=tuple(shardings))
+    return jax.jit(fn, in_shardings=tuple(shardings), compiler_options=compiler_options)

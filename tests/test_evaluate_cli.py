@@ -51,13 +51,14 @@ def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path, monkeypatc
     # 3 episodes at 2 worlds per call: the second call is padded to 2 worlds and the extra result dropped;
     # 3 videos asked for, of which the first call holds 2; --steps 6 is cut to the task's 4.
     rc = evaluate.main(["--checkpoint", str(run_dir), "--episodes", "3", "--worlds", "2", "--steps", "6",
-                        "--query-every", "2", "--videos", "3", "--devices", "1", "--out", str(out)])
+                        "--query-every", "2", "--videos", "3", "--devices", "1", "--cublas-gemms", "--out", str(out)])
     assert rc == 0
     printed = capsys.readouterr().out
     assert "videos: 2 (the first compiled call's episodes" in printed and "running 4" in printed
     report = json.loads((out / "report.json").read_text())
     assert report["task"] == TASK and report["episodes"] == 3 and report["steps"] == 4
     assert report["devices"] == 1 and report["query_every"] == 2
+    assert report["cublas_gemms"] is True  # the GPU compiler option was asked for (the CPU ignores it)
     per_seed = report["summary"]["per_seed"]
     assert len(per_seed) == 1 and per_seed[0]["episodes"] == 3 and 0.0 <= per_seed[0]["success"] <= 1.0
     assert report["length_mean"] == [4.0] and report["diverged"] == [0]

@@ -12,7 +12,7 @@ import pytest
 import ditjax
 import envs
 from ditjax import evaluation as ev
-from ditjax.rollout import rollout, rollout_seeds
+from ditjax.rollout import jit_over_devices, rollout, rollout_seeds
 from envs import experts
 
 TASK = "aloha_transfer_cube"
@@ -338,6 +338,19 @@ for n in (1, 4):
               "devices": len(res["progress"].sharding.device_set)}
 print("RESULT" + json.dumps(out))
 '''
+
+
+def test_jit_over_devices_hands_its_compiler_options_to_xla():
+    """The options reach XLA for this program only: an unknown one is refused by name, `CUBLAS_GEMMS` (a GPU
+    option, which the CPU ignores) gives the same numbers, and a plain jit elsewhere is unaffected."""
+    from ditjax.rollout import CUBLAS_GEMMS
+    x = jnp.arange(12.0).reshape(3, 4)
+    fn = lambda a, k: jnp.tanh(a @ a.T) + k
+    plain = jit_over_devices(fn, 2)(x, 1.0)
+    np.testing.assert_array_equal(jit_over_devices(fn, 2, compiler_options=CUBLAS_GEMMS)(x, 1.0), plain)
+    with pytest.raises(Exception, match="xla_no_such_option"):
+        jit_over_devices(fn, 2, compiler_options={"xla_no_such_option": True})(x, 1.0)
+    np.testing.assert_array_equal(jax.jit(fn)(x, 1.0), plain)
 
 
 def test_worlds_split_over_four_simulated_devices_match_one(tmp_path):
