@@ -726,6 +726,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                        vmap_cameras=True, attention="cudnn"),
                    lat("lat_bN_bf16", sc["lat_batch"], "bf16", "plan (default)"),
                    lat("lat_bN_bf16_precast", sc["lat_batch"], "bf16", "plan + params cast once", precast=True),
+                   lat("lat_bN_bf16_precast_no_triton_gemm", sc["lat_batch"], "bf16", "plan + params cast once, no "
+                       "Triton GEMMs (cuBLAS epilogues)", precast=True, env=NO_TRITON_GEMM),
                    lat("lat_bN_bf16_precast_cudnn", sc["lat_batch"], "bf16", "plan + params cast once + cuDNN "
                        "attention", precast=True, attention="cudnn"),  # where "auto"'s threshold should sit
                    lat("lat_bN_bf16_attention_check", sc["lat_batch"], "bf16", "plan + params cast once + cuDNN "
