@@ -318,9 +318,12 @@ def goal_table_for(cfg, env, text_encoder: str | None):
 PERIODIC_SEED = 10_000  # train.py's periodic evaluations: the episodes of evaluate.py --seed 10000
 
 
-def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_table=None, **rollout_kw):
+def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_table=None,
+                       compiler_options: dict | None = None, **rollout_kw):
     """`(params, step) -> {"success", "progress", "reached/<stage>" for each of the task's stages}` for train.py's
-    periodic evaluation (the same rollout as evaluate.py): the shares show which sub-step a policy is learning."""
+    periodic evaluation (the same rollout as evaluate.py): the shares show which sub-step a policy is learning.
+    `compiler_options`: XLA options for the rollout program only (`ditjax.rollout.CUBLAS_GEMMS`, as
+    `evaluate.py --cublas-gemms`)."""
     import envs
     from ditjax.data.normalize import stats_from_dict
     from ditjax.rollout import rollout
@@ -330,7 +333,8 @@ def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_tab
     stats = stats_from_dict(meta["stats"])
     if cfg.goal_dim and goal_table is None:
         goal_table = goal_table_for(cfg, env, meta.get("text_encoder"))
-    fn = jax.jit(lambda p, k: rollout(policy, p, env, k, stats=stats, goal_table=goal_table, **rollout_kw))
+    fn = jax.jit(lambda p, k: rollout(policy, p, env, k, stats=stats, goal_table=goal_table, **rollout_kw),
+                 compiler_options=compiler_options)
     # Every evaluation plays the same episodes (common random numbers): the curve's changes from one step to
     # the next, and the choice of the best checkpoint, are then the policy's, not the draw's. PERIODIC_SEED
     # keeps them apart from evaluate.py's --seed 0 episodes.

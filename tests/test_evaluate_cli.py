@@ -205,3 +205,8 @@ def test_periodic_eval_and_its_best_checkpoint(run_dir, tmp_path):
     assert best.cfg == loaded.cfg and best.meta["eval"] == first and best.meta["step"] == 10
     for a, b in zip(jax.tree_util.tree_leaves(best.params), jax.tree_util.tree_leaves(loaded.params)):
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    # XLA options reach the periodic rollout's program (train.py --eval-cublas-gemms): an unknown one is refused
+    odd = make_periodic_eval(policy, loaded.meta, task=TASK, episodes=2, steps=4, query_every=2,
+                             compiler_options={"xla_no_such_option": True})
+    with pytest.raises(Exception, match="xla_no_such_option"):
+        odd(loaded.params, 10)
