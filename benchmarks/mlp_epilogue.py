@@ -31,6 +31,7 @@ import numpy as np
 
 from common import kernel_profile, markdown_table, time_calls
 from ditjax import nn
+from ditjax.rollout import CUBLAS_GEMMS
 
 D, FFN = 512, 2048
 TWO_SQRT_2_OVER_PI = 1.5957691216057308  # 2 sqrt(2/pi): 0.5 (1 + tanh u) = sigmoid(2u)
@@ -174,14 +175,11 @@ VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm, "f32 thro
             **_tiled_variants("pallas GELU+fc2", mlp_pallas_fc2, FC2_TILES)}
 
 
-# XLA's Triton GEMM rewriter runs before its cuBLAS GEMM rewriter and wraps each dot (with its bias add) in a
-# `__triton_gemm` fusion, so the cuBLAS rewriter's GELU pattern never sees a dot; when autotuning then picks
-# cuBLAS for the fusion, only what is inside it (the bias) becomes an epilogue. Without Triton GEMMs the cuBLAS
-# rewriter sees the plain graph. Per-program compiler options, so a process keeps Triton GEMMs elsewhere.
-NO_TRITON_GEMM = {"xla_gpu_enable_triton_gemm": False}
+# The same MLPs compiled with `ditjax.rollout.CUBLAS_GEMMS` (no Triton GEMM fusions, which hide the dot from
+# XLA's cuBLAS rewriter and its GELU epilogue; see there), per program, so the other rows keep XLA's default.
 for _name in ("bf16 (ditjax)", "f32 GEMM output", "sigmoid form"):
     VARIANTS[f"{_name}, no Triton GEMM"] = VARIANTS[_name]
-COMPILER_OPTIONS = {n: NO_TRITON_GEMM for n in VARIANTS if n.endswith(", no Triton GEMM")}
+COMPILER_OPTIONS = {n: CUBLAS_GEMMS for n in VARIANTS if n.endswith(", no Triton GEMM")}
 
 
 def main(argv=None):

@@ -105,10 +105,15 @@ def main(argv=None) -> int:
         except EpisodeError as e:
             print(f"error: {e}", file=sys.stderr)
             return 1
-        path = episode_path(pathlib.Path(args.out), args.start_index + i)
-        write_episode(path, ep, jpeg_quality=args.jpeg_quality)
-        print(f"{bag} -> {path} ({ep.num_steps} steps, cameras {list(ep.images)})")
+        _write_numbered(args, i, bag, ep)
     return 0
+
+
+def _write_numbered(args, i: int, source, ep) -> None:
+    """An importer's i-th episode into --out, numbered from --start-index, and a line saying so."""
+    path = episode_path(pathlib.Path(args.out), args.start_index + i)
+    write_episode(path, ep, jpeg_quality=args.jpeg_quality)
+    print(f"{source} -> {path} ({ep.num_steps} steps, cameras {list(ep.images)})")
 
 
 def _import_act(args) -> int:
@@ -123,9 +128,7 @@ def _import_act(args) -> int:
         for i, f in enumerate(files):
             ep = read_act_episode(f, cameras=cameras, image_size=args.image_size, fps=args.fps, task=args.task,
                                   instruction=args.instruction, robot=args.robot, success=args.success)
-            path = episode_path(pathlib.Path(args.out), args.start_index + i)
-            write_episode(path, ep, jpeg_quality=args.jpeg_quality)
-            print(f"{f} -> {path} ({ep.num_steps} steps, cameras {list(ep.images)})")
+            _write_numbered(args, i, f, ep)
     except (EpisodeError, ImportError) as e:
         print(f"error: {e}", file=sys.stderr)
         return 1 if isinstance(e, EpisodeError) else 2

@@ -103,6 +103,9 @@ def read_act_episode(path, *, cameras=None, image_size=None, fps: float = ACT_FP
     with root:
         qpos = _dataset(root, "/observations/qpos", path)
         action = _dataset(root, "/action", path)
+        if qpos.ndim != 2 or action.ndim != 2:  # before any frame is decoded
+            raise EpisodeError(f"{path}: qpos and action must be [T, D], got {list(qpos.shape)} and "
+                               f"{list(action.shape)}")
         if "/observations/images" not in root:
             raise EpisodeError(f"{path}: no /observations/images group")
         in_file = list(root["/observations/images"].keys())
@@ -120,8 +123,6 @@ def read_act_episode(path, *, cameras=None, image_size=None, fps: float = ACT_FP
         images = {new: _frames(root, cam, colour.index(cam), compressed, lengths, path, image_size)
                   for cam, new in chosen.items()}
         sim = bool(root.attrs.get("sim", False))
-    if qpos.ndim != 2 or action.ndim != 2:
-        raise EpisodeError(f"{path}: qpos and action must be [T, D], got {list(qpos.shape)} and {list(action.shape)}")
     steps = {"qpos": len(qpos), "action": len(action), **{f"camera {c}": len(v) for c, v in images.items()}}
     if len(set(steps.values())) != 1:
         raise EpisodeError(f"{path}: streams of different lengths {steps}")
