@@ -34,10 +34,10 @@ def parse_args(argv=None):
     p.add_argument("--ensemble-m", type=float, default=0.01, help="temporal ensembling weight exp(-m * i)")
     p.add_argument("--ddim-steps", type=int, default=None, help="denoising steps (default: the config's)")
     p.add_argument("--no-ema", action="store_true", help="use raw params even where an EMA was saved")
-    p.add_argument("--cublas-gemms", action="store_true",
+    p.add_argument("--cublas-gemms", choices=("auto", "on", "off"), nargs="?", const="on", default="auto",
                    help="GPU: compile the rollout without XLA's Triton GEMM fusions, so cuBLAS folds the MLP's "
-                        "GELU into its GEMM (ditjax.rollout.CUBLAS_GEMMS; a 1,024-world query 11%% faster on an "
-                        "H100)")
+                        "GELU into its GEMM (ditjax.rollout.CUBLAS_GEMMS; 1,024 worlds 10%% more env steps/s on an "
+                        "H100). 'auto' (default): on from 64 worlds per device; the bare flag means 'on'")
     p.add_argument("--videos", type=int, default=2, help="episodes to save as MP4 (0: none)")
     p.add_argument("--mcap", action="store_true", help="also write the video episodes as MCAP files")
     p.add_argument("--text-encoder", default=None, help="override the runs' instruction encoder")
@@ -110,7 +110,7 @@ def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> 
     import envs
     from ditjax import evaluation as ev
     from ditjax.policy import make_policy
-    from ditjax.rollout import CUBLAS_GEMMS, jit_over_devices, rollout_seeds
+    from ditjax.rollout import gemm_options, jit_over_devices, rollout_seeds
 
     cfg = runs[0].cfg
     env = envs.make(task, cameras=cfg.cameras, image_size=cfg.image_size)
@@ -126,10 +126,11 @@ def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> 
     if args.steps and args.steps > env.horizon:  # every episode has ended by then: later steps change nothing
         print(f"--steps {args.steps}: {task} ends after {env.horizon} steps; running {env.horizon}")
 
+    gemms = gemm_options(args.cublas_gemms, worlds // len(devices))  # None: XLA's default GEMMs
     run_fn = jit_over_devices(lambda p, s, k: rollout_seeds(
         policy, p, env, k, stats_stack=s, steps=steps, query_every=args.query_every, ensemble=args.ensemble,
         ensemble_m=args.ensemble_m, goal_table=goal_table, frames=n_video, sample_steps=args.ddim_steps),
-        n_args=3, devices=devices, compiler_options=CUBLAS_GEMMS if args.cublas_gemms else None)
+        n_args=3, devices=devices, compiler_options=gemms)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
     chunks = [keys[i:i + worlds] for i in range(0, args.episodes, worlds)]
     if len(chunks[-1]) < worlds:  # pad the last call to the compiled batch size, drop the extra results
@@ -162,7 +163,8 @@ def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> 
             "per_instruction": ev.success_by_instruction(res["success"], res["instruction"], len(env.instructions)),
             "per_episode": {k: res[k].tolist() for k in ("success", "success_step", "stage", "progress", "length",
                                                          "instruction", "diverged")},
-            "device": str(jax.devices()[0].device_kind), "devices": len(devices), "cublas_gemms": args.cublas_gemms}
+            "device": str(jax.devices()[0].device_kind), "devices": len(devices),
+            "cublas_gemms": gemms is not None, "cublas_gemms_mode": args.cublas_gemms}
 
     t0 = time.perf_counter()
     bar = tqdm(total=args.episodes, desc=f"eval {task} x {len(runs)} run(s)", unit="ep")

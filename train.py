@@ -65,9 +65,9 @@ def parse_args(argv=None):
     p.add_argument("--eval-task", default=None, help="task for periodic closed-loop evaluation (default: data's)")
     p.add_argument("--eval-every", type=int, default=None, help="evaluate every N steps (0: never)")
     p.add_argument("--eval-episodes", type=int, default=None)
-    p.add_argument("--eval-cublas-gemms", action="store_true",
+    p.add_argument("--eval-cublas-gemms", choices=("auto", "on", "off"), nargs="?", const="on", default="auto",
                    help="GPU: compile the periodic evaluation's rollout without XLA's Triton GEMM fusions (as "
-                        "evaluate.py --cublas-gemms)")
+                        "evaluate.py --cublas-gemms; 'auto', the default: from 64 episodes)")
     p.add_argument("--set", action="append", default=[], metavar="FIELD=VALUE",
                    help="override any PolicyConfig or TrainConfig field (JSON value), repeatable")
     p.add_argument("--no-progress", action="store_true")
@@ -256,10 +256,10 @@ def main(argv=None):
     evaluate = None
     if tcfg.eval_every:
         from ditjax.evaluation import make_periodic_eval
-        from ditjax.rollout import CUBLAS_GEMMS
+        from ditjax.rollout import gemm_options
         evaluate = make_periodic_eval(policy, meta, task=args.eval_task or first.task,
                                       episodes=tcfg.eval_episodes, goal_table=goal_table,
-                                      compiler_options=CUBLAS_GEMMS if args.eval_cublas_gemms else None)
+                                      compiler_options=gemm_options(args.eval_cublas_gemms, tcfg.eval_episodes))
 
     import jax
     n = ditjax.count_params(jax.eval_shape(policy.init, jax.random.PRNGKey(0)))

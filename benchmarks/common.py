@@ -72,18 +72,19 @@ def jaxpr_flops(fn, *args) -> float:
 def model_flops(make_fn, *args) -> float:
     """`jaxpr_flops` of the model as specified, with the ResNet-18 stem counted as its direct 7x7 conv: the
     space-to-depth form that runs adds zero kernel taps and a zero channel, work the model does not need (about
-    1% of a dit_release training step), so MFU counts only the model's FLOPs.
+    1% of a dit_release training step), and so does the phase stem at inference (`vision.STEM_PHASES`: 2.9x the
+    stem's FLOPs), so MFU counts only the model's FLOPs.
 
     `make_fn()` must return a fresh function: traces are cached by function identity, so tracing the function
     that is then compiled, with the flag changed, could hand its compiled program this trace's stem.
     """
     from ditjax import vision
-    saved = vision.STEM_SPACE_TO_DEPTH
-    vision.STEM_SPACE_TO_DEPTH = False
+    saved = vision.STEM_SPACE_TO_DEPTH, vision.STEM_PHASES
+    vision.STEM_SPACE_TO_DEPTH = vision.STEM_PHASES = False
     try:
         return jaxpr_flops(make_fn(), *args)
     finally:
-        vision.STEM_SPACE_TO_DEPTH = saved
+        vision.STEM_SPACE_TO_DEPTH, vision.STEM_PHASES = saved
 
 
 def _jaxpr_flops(jaxpr) -> int:

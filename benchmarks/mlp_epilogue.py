@@ -153,6 +153,55 @@ def mlp_pallas_fc1(p, x, *, interpret=False, **tile):
     return nn.dense(p["fc2"], h.reshape(*x.shape[:-1], h.shape[-1]))
 
 
+F8 = jnp.float8_e4m3fn
+F8_MAX = 448.0  # e4m3's largest finite value
+
+
+def _quantize(v, scale):
+    """`v / scale` rounded to e4m3, clipped to its range (`_dequantize` with the same scale undoes it)."""
+    return jnp.clip(v.astype(jnp.float32) / scale, -F8_MAX, F8_MAX).astype(F8)
+
+
+def _dequantize(q, scale, dtype=jnp.bfloat16):
+    """The form XLA's GEMM rewriter matches as an FP8 operand: convert(f8) times a scalar scale."""
+    return q.astype(dtype) * scale.astype(dtype)
+
+
+def quantize_mlp(p):
+    """Each weight once to e4m3 with a per-tensor scale (as inference params are cast once); biases stay bf16."""
+    out = {}
+    for k in ("fc1", "fc2"):
+        sw = jnp.max(jnp.abs(p[k]["w"].astype(jnp.float32))) / F8_MAX
+        out[k] = {"w": _quantize(p[k]["w"], sw), "sw": sw, "b": p[k]["b"]}
+    return out
+
+
+def _fp8_dense(q, x, sx, direct=False):
+    """`direct`: the e4m3 operands straight into the dot (bf16 output), the scales applied after it."""
+    xq = _quantize(x, sx)
+    if direct:
+        y = jnp.dot(xq, q["w"], preferred_element_type=jnp.bfloat16) * (sx * q["sw"]).astype(jnp.bfloat16)
+    else:
+        y = jnp.dot(_dequantize(xq, sx), _dequantize(q["w"], q["sw"]))
+    return y + q["b"].astype(jnp.bfloat16)
+
+
+def mlp_fp8(q, x, scales=None, direct=False):
+    """The MLP with e4m3 GEMMs (H100: twice bf16's matrix rate): weights quantized once, activations per tensor,
+    by their amax in the program (`scales` None: one more reduction pass over x and over the hidden) or by given
+    calibrated scales (no reduction)."""
+    sx = jnp.max(jnp.abs(x.astype(jnp.float32))) / F8_MAX if scales is None else scales[0]
+    h = nn.gelu_tanh(_fp8_dense(q["fc1"], x, sx, direct))
+    sh = jnp.max(jnp.abs(h.astype(jnp.float32))) / F8_MAX if scales is None else scales[1]
+    return _fp8_dense(q["fc2"], h, sh, direct)
+
+
+def fp8_scales(p32, x32):
+    """Calibrated per-tensor activation scales (x and the hidden's amax / 448) from an f32 pass."""
+    h = nn.gelu_tanh(nn.dense(p32["fc1"], x32))
+    return jnp.stack([jnp.max(jnp.abs(x32)), jnp.max(jnp.abs(h))]) / F8_MAX
+
+
 # (rows, columns, K step, warps, stages, GELU form): Hopper's wgmma wants 64-row multiples and 4-warp groups
 TILES = [(128, 128, 64, 4, 3, "tanh"), (128, 256, 64, 8, 3, "tanh"), (128, 256, 64, 8, 3, "exp"),
          (256, 128, 64, 8, 3, "exp")]
@@ -179,6 +228,12 @@ VARIANTS = {"bf16 (ditjax)": nn.mlp, "f32 GEMM output": gelu_f32_gemm, "f32 thro
 # XLA's cuBLAS rewriter and its GELU epilogue; see there), per program, so the other rows keep XLA's default.
 for _name in ("bf16 (ditjax)", "f32 GEMM output", "sigmoid form"):
     VARIANTS[f"{_name}, no Triton GEMM"] = VARIANTS[_name]
+# e4m3 GEMMs (`mlp_fp8`): the arguments are the quantized weights, and with "static" the calibrated scales
+FP8_VARIANTS = {"fp8 dynamic scales": lambda q, x, s: mlp_fp8(q, x), "fp8 static scales": mlp_fp8,
+                "fp8 static scales, direct dot": functools.partial(mlp_fp8, direct=True)}
+for _name in list(FP8_VARIANTS):
+    FP8_VARIANTS[f"{_name}, no Triton GEMM"] = FP8_VARIANTS[_name]
+VARIANTS.update(FP8_VARIANTS)
 COMPILER_OPTIONS = {n: CUBLAS_GEMMS for n in VARIANTS if n.endswith(", no Triton GEMM")}
 
 
@@ -205,10 +260,13 @@ def main(argv=None):
     x32 = jax.random.normal(jax.random.key(1), (a.rows, D))
     x = x32.astype(jnp.bfloat16)
     ref = np.asarray(jax.jit(nn.mlp)(p32, x32))
+    q8, scales = jax.jit(quantize_mlp)(p), jax.jit(fp8_scales)(p32, x32)
     rows = []
     for name, fn in variants.items():
         if a.interpret and name.startswith("pallas"):
             fn = functools.partial(fn, interpret=True)
+        if name in FP8_VARIANTS:  # the same (params, x) call as the others, on the quantized weights
+            fn = functools.partial(lambda f8, _p, v: f8(q8, v, scales), fn)
         f = jax.jit(fn, compiler_options=COMPILER_OPTIONS.get(name))
         try:
             text = f.lower(p, x).compile().as_text()
@@ -217,17 +275,22 @@ def main(argv=None):
             print(rows[-1], flush=True)
             continue
         epilogues = sorted(set(re.findall(r'"epilogue":"(\w+)"', text)))
+        targets = sorted(set(re.findall(r'custom_call_target="([^"]+)"', text)))
+        gemm_types = sorted({t for m in re.finditer(r'custom-call\((.*?)\), custom_call_target="__cublas', text)
+                             for t in re.findall(r'\b(bf16|f16|f32|f8e4m3fn|f8e5m2)\[', m.group(1))})
         out = np.asarray(f(p, x), np.float32)
         t = time_calls(lambda: f(p, x), a.iters, warmup=5, sync=lambda o: o.block_until_ready())
         prof = kernel_profile(lambda: f(p, x), 10, tempfile.mkdtemp(prefix="mlp_epilogue_"))
         rows.append({"variant": name, "p50_ms": float(np.median(t)) * 1e3, "kernels": prof["kernels_per_call"],
                      "busy_ms": prof["busy_ms"], "epilogues": " ".join(epilogues) or "none",
+                     "targets": " ".join(targets), "gemm_operands": " ".join(gemm_types),
                      "max_abs_diff": float(np.abs(out - ref).max()), "max_abs": float(np.abs(ref).max())})
         print(rows[-1], flush=True)
     (a.out / "mlp_epilogue.md").write_text(
         f"{jax.devices()[0].device_kind}: dit_release MLP {D} -> {FFN} -> {D}, {a.rows} rows, bf16\n\n"
         + markdown_table(rows, [("variant", "variant"), ("p50_ms", "p50 ms"), ("busy_ms", "GPU busy ms"),
                                 ("kernels", "kernels/call"), ("epilogues", "cuBLASLt epilogues"),
+                                ("targets", "custom calls"), ("gemm_operands", "GEMM operand types"),
                                 ("max_abs_diff", "max abs diff vs f32"), ("max_abs", "max abs output")]) + "\n")
 
 

@@ -81,6 +81,12 @@ def _apply_variant(spec):
     if spec.get("stem") == "direct":
         from ditjax import vision
         vision.STEM_SPACE_TO_DEPTH = False
+    if spec.get("stem") == "s2d_2x2_inference":  # inference on the 2x2 space-to-depth stem (before 2026-12-25)
+        from ditjax import vision
+        vision.STEM_PHASES = False
+    if spec.get("stem") == "phases_train":  # training through the phase stem too (vision.STEM_PHASES_TRAIN)
+        from ditjax import vision
+        vision.STEM_PHASES_TRAIN = True
     if spec.get("stem") == "s2d_12ch":  # space-to-depth stem without the zero channel (before the seventh session)
         from ditjax import vision
         vision.STEM_PAD_CHANNELS = False
@@ -507,15 +513,17 @@ def _rollout_program(spec):
             return jax.lax.scan(body, s, None, length=steps)[1]
         return jax.jit(run).lower(keys).compile(), (keys,)
     import ditjax
-    from ditjax.rollout import rollout
+    from ditjax.rollout import gemm_options, rollout
     cfg = ditjax.PolicyConfig.preset(spec.get("preset", "dit_release"), cameras=ROLLOUT_CAMS, image_size=(size, size),
                                      proprio_dim=env.proprio_dim, action_dim=env.action_dim, chunk=100,
                                      compute_dtype="bfloat16", **spec.get("model", {}))
     policy = ditjax.make_policy(cfg)
     params = jax.jit(policy.init)(jax.random.PRNGKey(0))
     opts = {"fused": spec["fused"]} if spec.get("fused") else None
+    # the GEMM choice evaluate.py makes (--cublas-gemms auto: no Triton GEMM fusions from 64 worlds on a GPU)
     fn = jax.jit(lambda p, k: rollout(policy, p, env, k, steps=steps, query_every=spec["q"],
-                                      sample_options=opts)["success"])
+                                      sample_options=opts)["success"],
+                 compiler_options=gemm_options(spec.get("gemms", "auto"), n))
     return fn.lower(params, keys).compile(), (params, keys)
 
 
@@ -659,6 +667,9 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                   lat("lat_b1_vmapcams", 1, "bf16", "plan + vmapped cameras", vmap_cameras=True),
                                   lat("lat_b1_precast", 1, "bf16", "plan, params cast to bf16 once (inference_params)",
                                       precast=True, profile=20),
+                                  lat("lat_b1_precast_stem_2x2", 1, "bf16", "plan, params cast once, the 2x2 "
+                                      "space-to-depth stem (no phase stem)", precast=True, stem="s2d_2x2_inference",
+                                      profile=20),
                                   lat("lat_b1_precast_no_triton_gemm", 1, "bf16", "plan, params cast once, no "
                                       "Triton GEMMs (cuBLAS epilogues)", precast=True, env=NO_TRITON_GEMM,
                                       profile=20),
@@ -728,6 +739,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                    lat("lat_bN_bf16_precast", sc["lat_batch"], "bf16", "plan + params cast once", precast=True),
                    lat("lat_bN_bf16_precast_no_triton_gemm", sc["lat_batch"], "bf16", "plan + params cast once, no "
                        "Triton GEMMs (cuBLAS epilogues)", precast=True, env=NO_TRITON_GEMM),
+                   lat("lat_bN_bf16_precast_stem_2x2", sc["lat_batch"], "bf16", "plan + params cast once, the 2x2 "
+                       "space-to-depth stem (no phase stem)", precast=True, stem="s2d_2x2_inference"),
                    lat("lat_bN_bf16_precast_cudnn", sc["lat_batch"], "bf16", "plan + params cast once + cuDNN "
                        "attention", precast=True, attention="cudnn"),  # where "auto"'s threshold should sit
                    lat("lat_bN_bf16_attention_check", sc["lat_batch"], "bf16", "plan + params cast once + cuDNN "
@@ -746,6 +759,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_gn_custom_vjp", " (GroupNorm hand-written backward)", gn="custom_vjp"),
                   train_bf16("train_bf16_direct_stem", " (direct 7x7 stem conv)", stem="direct"),
                   train_bf16("train_bf16_stem_12ch", " (space-to-depth stem, 12 channels)", stem="s2d_12ch"),
+                  train_bf16("train_bf16_stem_phases", " (phase stem, as at inference)", stem="phases_train"),
                   train_bf16("train_bf16_reduce_window_pool", " (reduce_window max pool)", pool="reduce_window"),
                   train_bf16("train_bf16_autodiff_pool", " (nine-slice max pool, autodiff backward)",
                              pool="nine_slice_autodiff"),
@@ -836,14 +850,19 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         second.append(lat(f"roll_query_{n_query}_no_triton_gemm", n_query, "bf16",
                           f"plan + no Triton GEMMs (cuBLAS's GELU epilogue), one rollout query of {n_query} worlds",
                           mem=0.3, iters=10, env=NO_TRITON_GEMM, profile=3))
+        second.append(lat(f"roll_query_{n_query}_stem_2x2", n_query, "bf16",
+                          f"plan + the 2x2 space-to-depth stem (no phase stem), one rollout query of {n_query} "
+                          "worlds", mem=0.3, iters=10, stem="s2d_2x2_inference", profile=3))
         second.append(lat(f"roll_query_{n_query}_cublaslt", n_query, "bf16",
                           f"plan + cuBLASLt epilogues, one rollout query of {n_query} worlds", mem=0.3, iters=10,
                           env=CUBLASLT, profile=3))
-        for q in (1, 10):  # the whole loop without Triton GEMMs (`evaluate.py --cublas-gemms`): physics and the
-            # renderer compile without them too, so this is the switch's whole effect, beside roll_policy_{n}_q{q}
-            second.append(C(f"roll_policy_{n_query}_q{q}_no_triton_gemm", me, dict(kind="rollout", modes=[
-                mode(f"physics+render+policy q={q}, no Triton GEMMs", n_query, mode="policy", q=q)]), mem=0.3,
-                env=NO_TRITON_GEMM))
+        for q in (1, 10):  # the whole loop with XLA's Triton GEMM fusions (`evaluate.py --cublas-gemms off`, the
+            # default before 2026-12-25), beside roll_policy_{n}_q{q} (auto: cuBLAS GEMMs from 64 worlds)
+            second.append(C(f"roll_policy_{n_query}_q{q}_triton_gemm", me, dict(kind="rollout", modes=[
+                mode(f"physics+render+policy q={q}, Triton GEMMs", n_query, mode="policy", q=q, gemms="off")]),
+                mem=0.3))
+        second.append(C(f"roll_policy_{n_query}_q1_stem_2x2", me, dict(kind="rollout", stem="s2d_2x2_inference",
+                        modes=[mode("physics+render+policy q=1, 2x2 stem", n_query, mode="policy", q=1)]), mem=0.3))
         second.append(C("roll_physics_no_triton_gemm", me, dict(kind="rollout", modes=[
             mode("physics, no Triton GEMMs", n, mode="physics") for n in sc["physics_worlds"]]), mem=0.05,
             env=NO_TRITON_GEMM))

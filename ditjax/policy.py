@@ -292,7 +292,7 @@ def obs_encoder_apply(params, cfg: PolicyConfig, obs, *, key=None, train: bool =
     film_goal = goal.astype(dtype) if goal is not None and _film_goal_dim(cfg) else None
 
     def tokenize(p, img):
-        return vision.tokenizer_apply(p, img, cfg.tokenizer, goal_BG=film_goal, dtype=dtype)
+        return vision.tokenizer_apply(p, img, cfg.tokenizer, goal_BG=film_goal, dtype=dtype, inference=not train)
 
     if vmap_cameras and not cfg.share_tokenizer and len(cfg.cameras) > 1:
         stacked = jax.tree_util.tree_map(lambda *xs: jnp.stack(xs), *[params["tokenizers"][c] for c in cfg.cameras])

@@ -34,10 +34,27 @@ ENSEMBLES = ("exp", "none")
 # XLA's Triton GEMM pass runs before its cuBLAS GEMM pass and wraps each dot, with its bias add, in a fusion, so
 # the cuBLAS pass never sees the MLP's `dot -> bias -> tanh-GELU` and the GELU stays a separate read and write
 # of the [worlds x 100, 2048] hidden. Without the fusions cuBLAS takes the GELU as a BIAS_GELU epilogue. H100,
-# 2026-12-25: `dit_release`'s MLP at 102,400 rows 0.906 -> 0.641 ms of GPU time, one 1,024-world query
-# 185.3 -> 165.7 ms; batch-1 sampling 5.97 -> 7.80 ms (Triton's fusions suit small GEMMs). Not on by default:
-# the whole rollout (physics and renderer included) has not been timed with it. CPU and other backends ignore it.
+# 2026-12-25, `dit_release`, 3 cameras: one 1,024-world query 185.3 -> 165.7 ms; the whole 1,024-world rollout
+# 4,927 -> 5,398 env steps/s at q = 1 and 34,927 -> 37,473 at q = 10 (MJX physics alone 5.01 -> 5.20 ms a
+# step); `policy.sample` at batch 64 18.17 -> 17.02 ms, at batch 1 5.97 -> 7.80 ms (Triton's fusions suit
+# small GEMMs). CPU and other backends ignore the option.
 CUBLAS_GEMMS = {"xla_gpu_enable_triton_gemm": False}
+# `gemm_options("auto", worlds)` takes CUBLAS_GEMMS from this many worlds per device (measured faster at 64 and
+# 1,024, slower at 1; the crossing between 1 and 64 is not measured)
+CUBLAS_MIN_WORLDS = 64
+GEMM_MODES = ("auto", "on", "off")
+
+
+def gemm_options(mode: str, worlds_per_device: int, platform: str | None = None) -> dict | None:
+    """The compiler options of a rollout program over `worlds_per_device` worlds on each device: `"on"` gives
+    `CUBLAS_GEMMS`, `"off"` None (XLA's default), `"auto"` CUBLAS_GEMMS on a GPU with at least
+    `CUBLAS_MIN_WORLDS` worlds per device, else None. `platform` defaults to JAX's default backend."""
+    if mode not in GEMM_MODES:
+        raise ValueError(f"GEMM mode {mode!r}: expected one of {GEMM_MODES}")
+    if mode == "auto":
+        platform = jax.default_backend() if platform is None else platform
+        mode = "on" if platform in ("gpu", "cuda", "rocm") and worlds_per_device >= CUBLAS_MIN_WORLDS else "off"
+    return CUBLAS_GEMMS if mode == "on" else None
 
 
 @jax.tree_util.register_dataclass

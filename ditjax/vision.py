@@ -275,17 +275,130 @@ def stem_conv_s2d(params, x):
     return nn.conv({"w": k}, xs, stride=1, padding="VALID")
 
 
-def _resnet18_apply(params, x):
+# At inference (`tokenizer_apply(..., inference=True)`, which `policy.sample` and the rollout use) on batches of
+# at least STEM_PHASES_MIN_BATCH images, the stem, its GroupNorm + ReLU and the 3x3/2 max pool run on the stem
+# output's four stride-2 phases (`stem_phases`): one 3x3 conv with 4 x 64 outputs over 4x4 space-to-depth
+# blocks (48 channels), which tensor-core kernels run well. The 2x2 form's 4x4 conv over 16 channels took 3.2 ms
+# per camera at 1,024 worlds (H100, 2026-12-25: 77 TFLOP/s, 9.5 ms of a 163 ms query). H200, 2026-12-25: a
+# 1,024-world query 171.9 against 177.2 ms, the rollout 5,823 against 5,690 env steps/s; batch 64 unchanged
+# (18.25 / 18.18 ms); batch 1 5.88 against 5.68 ms (24 more kernels), hence the threshold (the crossing between
+# 64 and 1,024 is not measured; those rows pooled with zeros for padding, a maximum chain equal to `_phase_pool`'s
+# forward). Training keeps the 2x2 form unless STEM_PHASES_TRAIN.
+# STEM_PHASES = False: the 2x2 form everywhere. The same numbers either way, to float round-off.
+STEM_PHASES = True
+STEM_PHASES_MIN_BATCH = 256
+# The phase stem in training too (any batch): not timed on a GPU yet (suite case `train_bf16_stem_phases`).
+STEM_PHASES_TRAIN = False
+
+
+def _phase_kernel(w, p: int, q: int):
+    """The 7x7 kernel [7, 7, C, O] as the 3x3 block kernel [3, 3, 16C, O] of output phase (p, q).
+
+    Output row 2i + p of the padding-3 stride-2 conv reads input rows 4i + 2p - 3 .. 4i + 2p + 3, inside the
+    4-row blocks i - 1, i, i + 1; the block row 4m + u (m the block offset) holds tap k = 4m + u - 1 - 2p."""
+    c, o = w.shape[2:]
+    k = jnp.pad(w, ((1 + 2 * p, 4 - 2 * p), (1 + 2 * q, 4 - 2 * q), (0, 0), (0, 0)))  # [12, 12, C, O]
+    return k.reshape(3, 4, 3, 4, c, o).transpose(0, 2, 1, 3, 4, 5).reshape(3, 3, 16 * c, o)
+
+
+def stem_phases(conv_params, norm_params, x):
+    """`max_pool_3x3_s2(relu(GroupNorm(conv7x7_s2(x))), padding 1)` for x [B, H, W, C], H and W multiples of 4.
+
+    The stem output's pixel (2i + p, 2j + q) is channel block (2p + q) of one 3x3 VALID conv over the 4x4
+    space-to-depth blocks of x padded by one block: four phases at the pooled resolution, never interleaved.
+    GroupNorm's statistics span all of them (a free reshape makes the phases spatial positions). The pooled
+    cell (i, j) covers stem rows 2i - 1, 2i, 2i + 1, i.e. phase row 0 at i and phase row 1 at i - 1 and i (and
+    likewise for columns): nine cells, the outside ones -inf. `_phase_pool` has a hand-written backward (the
+    winner's index kept as int8, as `_pool9`), so the phase stem can also train (`STEM_PHASES_TRAIN`)."""
+    b, h, w, c = x.shape
+    k = conv_params["w"].astype(x.dtype)
+    o = k.shape[-1]
+    k = jnp.concatenate([_phase_kernel(k, p, q) for p in (0, 1) for q in (0, 1)], axis=-1)  # [3, 3, 16C, 4O]
+    xp = jnp.pad(x, ((0, 0), (4, 4), (4, 4), (0, 0)))
+    hb, wb = h // 4 + 2, w // 4 + 2
+    xs = xp.reshape(b, hb, 4, wb, 4, c).transpose(0, 1, 3, 2, 4, 5).reshape(b, hb, wb, 16 * c)
+    y = nn.conv({"w": k}, xs, stride=1, padding="VALID")                          # [B, H/4, W/4, 4O]
+    y = nn.group_norm(norm_params, y.reshape(b, h // 4, w, o), groups=_R18_GROUPS, relu=True)
+    return _phase_pool(y.reshape(b, h // 4, w // 4, 2, 2, o))
+
+
+# The 3x3/2 pool's window on the phases, in torch's row-major window order (the first maximum keeps the
+# gradient): window row a = 0, 1, 2 is stem row 2i - 1, 2i, 2i + 1, i.e. phase row 1 one cell up, phase row 0,
+# phase row 1; likewise for columns. (phase row, phase column, shifted up, shifted left) per window cell.
+_PHASE_WINDOW = [((1, 0, 1)[a], (1, 0, 1)[c], a == 0, c == 0) for a in range(3) for c in range(3)]
+
+
+def _phase_windows(y6):
+    """The nine [N, Ho, Wo, C] window cells of each pooled cell, from the phases [N, Ho, Wo, 2, 2, C]; cells
+    outside the image are -inf, as the full-resolution pool's padding."""
+    out = []
+    for pr, pc, up, left in _PHASE_WINDOW:
+        v = y6[:, :, :, pr, pc]
+        v = jnp.pad(v, ((0, 0), (int(up), 0), (int(left), 0), (0, 0)), constant_values=-jnp.inf)
+        out.append(v[:, :v.shape[1] - int(up), :v.shape[2] - int(left)])
+    return out
+
+
+@jax.custom_vjp
+def _phase_pool(y6):
+    out = None
+    for win in _phase_windows(y6):
+        out = win if out is None else jnp.maximum(out, win)
+    return out
+
+
+def _phase_pool_fwd(y6):
+    wins = _phase_windows(y6)
+    out, arg = wins[0], jnp.zeros(wins[0].shape, jnp.int8)
+    for k, win in enumerate(wins[1:], 1):
+        better = win > out  # strict: the first maximum in window order keeps the gradient
+        out, arg = jnp.where(better, win, out), jnp.where(better, jnp.int8(k), arg)
+    return out, arg
+
+
+def _phase_pool_bwd(arg, g):
+    """Each pooled gradient to its winning cell: per phase plane, the masked gradients of the window cells it
+    holds, shifted back (down / right) where the window took them from one cell up / left. All at the pooled
+    resolution: no strided scatter and no interleaving."""
+    g32 = g.astype(jnp.float32)
+    planes = [[None, None], [None, None]]
+    for k, (pr, pc, up, left) in enumerate(_PHASE_WINDOW):
+        part = jnp.where(arg == k, g32, 0.0)
+        part = jnp.pad(part, ((0, 0), (0, int(up)), (0, int(left)), (0, 0)))[:, int(up):, int(left):]
+        planes[pr][pc] = part if planes[pr][pc] is None else planes[pr][pc] + part
+    return (jnp.stack([jnp.stack(row, axis=3) for row in planes], axis=3).astype(g.dtype),)
+
+
+_phase_pool.defvjp(_phase_pool_fwd, _phase_pool_bwd)
+
+
+def resnet18_stem(params, x, inference: bool = False):
+    """The ResNet-18 stem (conv, GroupNorm + ReLU, 3x3/2 max pool) in the form that runs: on images whose sides
+    are multiples of 4, the phase stem at inference on batches of at least STEM_PHASES_MIN_BATCH images, and in
+    training with STEM_PHASES_TRAIN (STEM_PHASES off turns both off); else the full-resolution form."""
+    phases = STEM_PHASES and (x.shape[0] >= STEM_PHASES_MIN_BATCH if inference else STEM_PHASES_TRAIN)
+    if phases and x.shape[1] % 4 == 0 and x.shape[2] % 4 == 0:
+        return stem_phases(params["conv1"], params["bn1"], x)
+    return _stem_full_resolution(params, x)
+
+
+def _resnet18_apply(params, x, inference: bool = False):
+    x = resnet18_stem(params, x, inference)
+    for i, s in enumerate(_R18_STRIDES):
+        for j, block in enumerate(params[f"layer{i + 1}"]):
+            x = _basic_block(block, x, s if j == 0 else 1)
+    return x
+
+
+def _stem_full_resolution(params, x):
+    """The stem conv (2x2 space-to-depth or direct), GroupNorm + ReLU and the 3x3/2 max pool, at the stem's
+    full resolution."""
     if STEM_SPACE_TO_DEPTH and x.shape[1] % 2 == 0 and x.shape[2] % 2 == 0:
         x = stem_conv_s2d(params["conv1"], x)
     else:
         x = nn.conv(params["conv1"], x, stride=2, padding=3)
     x = nn.group_norm(params["bn1"], x, groups=_R18_GROUPS, relu=True)
-    x = _max_pool_3x3_s2(x, 1)
-    for i, s in enumerate(_R18_STRIDES):
-        for j, block in enumerate(params[f"layer{i + 1}"]):
-            x = _basic_block(block, x, s if j == 0 else 1)
-    return x
+    return _max_pool_3x3_s2(x, 1)
 
 
 # ----------------------------------------------------------------------------------------------- resnet26_film
@@ -389,8 +502,10 @@ def tokenizer_init(key, kind: str, *, image_size, goal_dim: int | None = None) -
     return _conv_stem_init(key, None if goal_dim is None else int(goal_dim))
 
 
-def tokenizer_apply(params, images_BHWC_uint8, kind: str, *, goal_BG=None, dtype=jnp.float32):
-    """uint8 [B, H, W, 3] images -> tokens [B, (H/32)*(W/32), width] in `dtype`, row-major over (H, W)."""
+def tokenizer_apply(params, images_BHWC_uint8, kind: str, *, goal_BG=None, dtype=jnp.float32,
+                    inference: bool = False):
+    """uint8 [B, H, W, 3] images -> tokens [B, (H/32)*(W/32), width] in `dtype`, row-major over (H, W).
+    `inference`: forms that are faster without a gradient (`STEM_PHASES`); the same numbers to round-off."""
     _check_kind(kind)
     _check_images(kind, images_BHWC_uint8)
     dtype = jnp.dtype(dtype)
@@ -399,7 +514,7 @@ def tokenizer_apply(params, images_BHWC_uint8, kind: str, *, goal_BG=None, dtype
     _check_goal(kind, params, goal_BG, images_BHWC_uint8.shape[0])
     x = _preprocess(images_BHWC_uint8, dtype)
     if kind == "resnet18_gn":
-        fmap = _resnet18_apply(params, x)
+        fmap = _resnet18_apply(params, x, inference)
     elif kind == "resnet26_film":
         fmap = _resnet26_apply(params, x, goal_BG)
     else:

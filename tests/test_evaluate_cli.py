@@ -58,7 +58,8 @@ def test_report_video_and_padding_of_the_last_call(run_dir, tmp_path, monkeypatc
     report = json.loads((out / "report.json").read_text())
     assert report["task"] == TASK and report["episodes"] == 3 and report["steps"] == 4
     assert report["devices"] == 1 and report["query_every"] == 2
-    assert report["cublas_gemms"] is True  # the GPU compiler option was asked for (the CPU ignores it)
+    # the bare flag is "on": the GPU compiler option went to the program (the CPU ignores it)
+    assert report["cublas_gemms"] is True and report["cublas_gemms_mode"] == "on"
     per_seed = report["summary"]["per_seed"]
     assert len(per_seed) == 1 and per_seed[0]["episodes"] == 3 and 0.0 <= per_seed[0]["success"] <= 1.0
     assert report["length_mean"] == [4.0] and report["diverged"] == [0]
@@ -101,6 +102,7 @@ def test_a_crash_keeps_the_episodes_already_done(run_dir, tmp_path, monkeypatch)
                        "--query-every", "2", "--videos", "0", "--devices", "1", "--out", str(out)])
     report = json.loads((out / "report.json").read_text())
     assert not report["complete"] and report["episodes_done"] == 2 and report["episodes"] == 3
+    assert report["cublas_gemms_mode"] == "auto" and report["cublas_gemms"] is False  # the CPU: XLA's default
     assert report["summary"]["per_seed"][0]["episodes"] == 2
     assert np.shape(report["per_episode"]["success"]) == (1, 2)
     # A rerun into the same folder dies while compiling: the earlier report, even a complete one, must not

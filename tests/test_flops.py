@@ -88,7 +88,7 @@ def test_kernel_summary_counts_launches_per_class_and_short_kernels():
     assert "| convolution (cuDNN) | 0.1 | 0.9615 | 1 |" in text
 
 
-def test_model_flops_count_the_direct_stem_and_leave_the_running_form_alone():
+def test_model_flops_count_the_direct_stem_and_leave_the_running_form_alone(monkeypatch):
     """MFU's FLOPs: the ResNet-18 stem as the 7x7 conv the model specifies, not the space-to-depth form (with
     its zero taps and zero channel) that runs; the stem switch is restored and the program traced afterwards
     runs the space-to-depth form."""
@@ -102,6 +102,12 @@ def test_model_flops_count_the_direct_stem_and_leave_the_running_form_alone():
     assert model_flops(lambda: lambda p, x: stem(p, x), p, x) == direct
     assert vision.STEM_SPACE_TO_DEPTH is True
     assert jaxpr_flops(stem, p, x) == 2 * (2 * 8 * 8 * 8) * (4 * 4 * 16)   # what runs: 4x4 taps over 16 channels
+    # inference's phase stem (3x3 taps over 4x4 blocks, four phases out) is counted as the direct conv too
+    monkeypatch.setattr(vision, "STEM_PHASES_MIN_BATCH", 2)
+    params = {"conv1": nn.conv_init(jax.random.PRNGKey(1), 7, 3, 16), "bn1": nn.group_norm_init(16)}  # 16 groups
+    pooled = lambda: lambda q, v: vision.resnet18_stem(q, v, inference=True)
+    assert model_flops(pooled, params, x) == 2 * (2 * 8 * 8 * 16) * (7 * 7 * 3)
+    assert jaxpr_flops(pooled(), params, x) == 2 * (2 * 4 * 4 * 4 * 16) * (3 * 3 * 48)   # what runs
 
 
 def test_bf16_agreement_report_judges_windows_after_the_first_and_adds_the_noise_floor():

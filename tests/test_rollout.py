@@ -353,6 +353,21 @@ def test_jit_over_devices_hands_its_compiler_options_to_xla():
     np.testing.assert_array_equal(jax.jit(fn)(x, 1.0), plain)
 
 
+def test_gemm_options_take_cublas_gemms_only_for_many_worlds_on_a_gpu():
+    """`"auto"` (evaluate.py's and train.py's default) switches Triton GEMMs off on a GPU from
+    `CUBLAS_MIN_WORLDS` worlds per device, where cuBLAS's GELU epilogue was measured faster, and never on the
+    CPU; `"on"` / `"off"` force it; any other mode is refused by name."""
+    from ditjax.rollout import CUBLAS_GEMMS, CUBLAS_MIN_WORLDS, gemm_options
+    n = CUBLAS_MIN_WORLDS
+    assert gemm_options("auto", n, "gpu") == CUBLAS_GEMMS and gemm_options("auto", 4 * n, "cuda") == CUBLAS_GEMMS
+    assert gemm_options("auto", n - 1, "gpu") is None and gemm_options("auto", 1, "gpu") is None
+    assert gemm_options("auto", 4 * n, "cpu") is None and gemm_options("auto", 4 * n, "tpu") is None
+    assert gemm_options("on", 1, "cpu") == CUBLAS_GEMMS and gemm_options("off", 4 * n, "gpu") is None
+    assert gemm_options("auto", 4 * n) is (CUBLAS_GEMMS if jax.default_backend() == "gpu" else None)
+    with pytest.raises(ValueError, match="'yes'"):
+        gemm_options("yes", n, "gpu")
+
+
 def test_worlds_split_over_four_simulated_devices_match_one(tmp_path):
     """`jit_over_devices` shards the worlds (issue 10's sharded evaluation); results equal one device's."""
     import os

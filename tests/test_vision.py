@@ -14,7 +14,7 @@ B = 2
 GOAL_DIM = 8
 
 # One jitted function shared by every test (kind and dtype are static), so each (kind, dtype, shape) compiles once.
-apply_jit = jax.jit(vision.tokenizer_apply, static_argnums=(2,), static_argnames=("dtype",))
+apply_jit = jax.jit(vision.tokenizer_apply, static_argnums=(2,), static_argnames=("dtype", "inference"))
 # Init under jit too: eagerly, every distinct weight shape would compile its own random kernel.
 init_jit = jax.jit(vision.tokenizer_init, static_argnums=(1,), static_argnames=("image_size", "goal_dim"))
 
@@ -514,6 +514,75 @@ def test_space_to_depth_stem_equals_the_direct_conv(c, pad_channels, block_chann
     g_direct = jax.grad(lambda p: jnp.sum(nn.conv(p, x, stride=2, padding=3) * w))(p)["w"]
     g_s2d = jax.grad(lambda p: jnp.sum(vision.stem_conv_s2d(p, x) * w))(p)["w"]
     np.testing.assert_allclose(np.asarray(g_s2d), np.asarray(g_direct), atol=1e-4)
+
+
+@pytest.mark.parametrize("shape", [(2, 32, 20, 3), (1, 16, 16, 3)])
+def test_phase_stem_equals_conv_norm_relu_pool(shape):
+    """`stem_phases` (inference: one 3x3 conv over 4x4 blocks, 48 channels in, the four output phases out, pooled
+    without interleaving them) is the 2x2 form's conv + GroupNorm + ReLU + 3x3/2 max pool, also with negative
+    GroupNorm scales (where pooling before the norm would be wrong) and at the borders' padded windows."""
+    p = {"conv1": nn.conv_init(jax.random.PRNGKey(0), 7, 3, 64),
+         "bn1": {"scale": jax.random.normal(jax.random.PRNGKey(3), (64,)),
+                 "bias": jax.random.normal(jax.random.PRNGKey(4), (64,))}}
+    x = jax.random.normal(jax.random.PRNGKey(1), shape)
+    ref = vision.resnet18_stem(p, x)
+    out = vision.stem_phases(p["conv1"], p["bn1"], x)
+    assert out.shape == ref.shape == (shape[0], shape[1] // 4, shape[2] // 4, 64)
+    np.testing.assert_allclose(np.asarray(out), np.asarray(ref), atol=2e-5)
+    assert float(jnp.mean(ref == 0)) > 0.05  # the ReLU zeroed cells, so zero padding was exercised
+    convs = [e for e in jax.make_jaxpr(vision.stem_phases)(p["conv1"], p["bn1"], x).jaxpr.eqns
+             if e.primitive.name == "conv_general_dilated"]
+    assert [e.invars[1].aval.shape for e in convs] == [(3, 3, 48, 256)]
+    # the parameter gradients of both forms (STEM_PHASES_TRAIN trains through the phases)
+    w = jax.random.normal(jax.random.PRNGKey(2), ref.shape)
+    g_ref = jax.grad(lambda q: jnp.sum(vision.resnet18_stem(q, x) * w))(p)
+    g_phase = jax.grad(lambda q: jnp.sum(vision.stem_phases(q["conv1"], q["bn1"], x) * w))(p)
+    for a, b in zip(jax.tree_util.tree_leaves(g_phase), jax.tree_util.tree_leaves(g_ref)):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5 * float(jnp.abs(b).max()))
+
+
+def test_phase_pool_and_its_gradient_equal_the_full_resolution_pool_at_ties():
+    """The pool on the phases [N, Ho, Wo, 2, 2, C] is the 3x3/2 padding-1 pool of the interleaved image, and its
+    hand-written backward sends each gradient to the same cell, the first maximum in window order, where small
+    integer values make many ties."""
+    rng = np.random.default_rng(0)
+    y6 = jnp.asarray(rng.integers(-2, 3, (2, 5, 6, 2, 2, 3)).astype(np.float32))
+    full = y6.transpose(0, 1, 3, 2, 4, 5).reshape(2, 10, 12, 3)  # pixel (2i + p, 2j + q) = phase (p, q) at (i, j)
+    g = jnp.asarray(rng.normal(size=(2, 5, 6, 3)).astype(np.float32))
+    np.testing.assert_array_equal(np.asarray(vision._phase_pool(y6)), np.asarray(vision._max_pool_3x3_s2(full, 1)))
+    g_phase = jax.grad(lambda v: jnp.sum(vision._phase_pool(v) * g))(y6)
+    g_full = jax.grad(lambda v: jnp.sum(vision._max_pool_3x3_s2(v, 1) * g))(full)
+    np.testing.assert_allclose(np.asarray(g_phase.transpose(0, 1, 3, 2, 4, 5).reshape(full.shape)),
+                               np.asarray(g_full), atol=1e-6)
+    assert float(jnp.sum(g_phase != 0)) < g_phase.size / 2  # most cells win nothing: the routing was exercised
+
+
+def test_tokenizer_inference_form_matches_training_form(params, monkeypatch):
+    """`inference=True` (what sampling uses) takes the phase stem from STEM_PHASES_MIN_BATCH images whose sides
+    are multiples of 4, and gives the training form's tokens in f32 and bf16; below the batch threshold, with
+    STEM_PHASES off, or on sides not a multiple of 4 it runs the training form itself."""
+    monkeypatch.setattr(vision, "STEM_PHASES_MIN_BATCH", B)
+    images = _images(3)
+    p = params["resnet18_gn"]
+    infer_jit = jax.jit(lambda p, im, dtype: vision.tokenizer_apply(p, im, "resnet18_gn", dtype=dtype,
+                                                                    inference=True), static_argnums=(2,))
+    for dtype, tol in ((jnp.float32, 1e-4), (jnp.bfloat16, 0.1)):
+        train = apply_jit(p, images, "resnet18_gn", dtype=dtype)
+        infer = infer_jit(p, images, dtype)
+        np.testing.assert_allclose(np.asarray(infer, np.float32), np.asarray(train, np.float32), atol=tol)
+
+    def stem_kernels(x, inference=True):
+        eqns = jax.make_jaxpr(lambda q, v: vision.resnet18_stem(q, v, inference))(p, x).jaxpr.eqns
+        return [e.invars[1].aval.shape for e in eqns if e.primitive.name == "conv_general_dilated"]
+    x = jax.random.normal(jax.random.PRNGKey(5), (B, 16, 16, 3))
+    assert stem_kernels(x) == [(3, 3, 48, 256)]                   # the phase stem
+    assert stem_kernels(x, inference=False) == [(4, 4, 16, 64)]   # training: the 2x2 form
+    assert stem_kernels(x[:B - 1]) == [(4, 4, 16, 64)]            # below the batch threshold
+    assert stem_kernels(jnp.zeros((B, 18, 18, 3))) == [(4, 4, 16, 64)]  # even sides, not multiples of 4
+    monkeypatch.setattr(vision, "STEM_PHASES_TRAIN", True)
+    assert stem_kernels(x[:B - 1], inference=False) == [(3, 3, 48, 256)]  # training on the phases, any batch
+    monkeypatch.setattr(vision, "STEM_PHASES", False)  # the master switch: off for inference and training
+    assert stem_kernels(x) == [(4, 4, 16, 64)] and stem_kernels(x, inference=False) == [(4, 4, 16, 64)]
 
 
 def test_weight_standardisation_matches_bit_std_conv():
