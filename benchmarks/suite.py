@@ -629,10 +629,11 @@ SETUPS = {"peak": setup_peak, "train_ours": setup_train_ours, "train_part": setu
 # ----------------------------------------------------------------------------------------------- the case list
 
 FULL = dict(preset="dit_release", image=224, batch=150, small_batch=128, small_image=128, lat_batch=64,
-            worlds=(1, 64, 1024), physics_worlds=(1, 64, 1024, 4096), paper="dit_paper", peak_n=8192, model={})
+            stem_batch=256, worlds=(1, 64, 1024), physics_worlds=(1, 64, 1024, 4096), paper="dit_paper", peak_n=8192,
+            model={})
 # --smoke: the same cases at toy sizes, for CPU checks; two heads of 16 so the fused decoder's cases run too
-SMOKE = dict(preset="tiny", image=32, batch=2, small_batch=2, small_image=32, lat_batch=2, worlds=(1, 2),
-             physics_worlds=(1, 2), paper="tiny", peak_n=256, model={"heads": 2})
+SMOKE = dict(preset="tiny", image=32, batch=2, small_batch=2, small_image=32, lat_batch=2,
+             stem_batch=4, worlds=(1, 2), physics_worlds=(1, 2), paper="tiny", peak_n=256, model={"heads": 2})
 
 
 TRITON_ANY = {"XLA_FLAGS": "--xla_gpu_triton_gemm_any=true"}
@@ -753,6 +754,11 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                                                 modes=["f32", "bf16"]), mem=0.06))
         extras += [lat("lat_b1_f32", 1, "f32", "plan (default)"),
                    lat("lat_bN_f32", sc["lat_batch"], "f32", "plan (default)")]
+        # where the phase stem's batch threshold (vision.STEM_PHASES_MIN_BATCH) should sit: at it, with and without
+        extras += [lat("lat_b256_bf16_precast", sc["stem_batch"], "bf16", "plan + params cast once (phase stem)",
+                       precast=True, mem=0.1),
+                   lat("lat_b256_bf16_precast_stem_2x2", sc["stem_batch"], "bf16", "plan + params cast once, the 2x2 "
+                       "space-to-depth stem (no phase stem)", precast=True, stem="s2d_2x2_inference", mem=0.1)]
     if "profile" in groups:  # the profiles and A/B variants that explain the train and latency rows
         first += [train_main,
                   train_bf16("train_bf16_gn_two_pass", " (two-pass GroupNorm)", gn="two_pass"),
