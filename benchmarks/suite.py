@@ -501,6 +501,26 @@ def _rollout_program(spec):
             s, _ = jax.lax.scan(lambda s, _: (jax.vmap(env.step)(s, a), None), s, None, length=steps)
             return s.success
         return jax.jit(run).lower(keys).compile(), (keys,)
+    if mode == "physics_expert":
+        # The "physics" mode holds the reset pose, where the solver converges in few iterations. Here the
+        # scripted expert's recorded actions are replayed from its state at step `start` (grasps and contacts
+        # in the middle of an episode; the vmapped solver loop runs until its slowest world converges).
+        import jax.numpy as jnp
+        from envs import experts
+        env = envs.make(task, cameras=())
+        start = spec.get("start", 200)
+        if start + steps > env.horizon:
+            raise ValueError(f"physics_expert: start {start} + steps {steps} exceeds {task}'s {env.horizon} steps")
+        traj, _ = experts.run_episodes(env, keys)
+        acts = jnp.asarray(traj["actions"]).transpose(1, 0, 2)  # [T, B, A]
+        k_reset = jax.vmap(lambda k: jax.random.split(k)[0])(keys)  # the expert's resets (experts._rollout_fn)
+
+        def play(s, a_TBA):
+            return jax.lax.scan(lambda s, a: (jax.vmap(lambda st, x: env.step(st, x, render=False))(s, a), None),
+                                s, a_TBA)[0]
+        s_start = jax.jit(lambda k, a: play(jax.vmap(env.reset)(k), a))(k_reset, acts[:start])
+        window = acts[start:start + steps]
+        return jax.jit(lambda s, a: play(s, a).success).lower(s_start, window).compile(), (s_start, window)
     env = envs.make(task, cameras=ROLLOUT_CAMS, image_size=(size, size))
     if mode == "render":
         def run(keys):
@@ -802,6 +822,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         # two workers, so the seven small programs compile in two processes rather than one after another
         second.append(C("roll_physics", me, dict(kind="rollout", modes=[
             mode("physics", n, mode="physics") for n in sc["physics_worlds"]]), mem=0.05))
+        # physics under the expert's actions in mid-episode (grasps, contacts), beside the held pose's rows
+        extras.append(C("roll_physics_expert", me, dict(kind="rollout", modes=[
+            mode("physics, expert actions from step 200", n, mode="physics_expert", start=200)
+            for n in sc["physics_worlds"]]), mem=0.05))
         second.append(C("roll_physics_render", me, dict(kind="rollout", modes=[
             mode("physics+render (3 cams)", n, mode="render") for n in sc["worlds"]]), mem=0.1))
         big = max(sc["physics_worlds"])  # beyond the policy's world counts: 4096 worlds
