@@ -582,7 +582,12 @@ def setup_rollout(spec):
                 if flops:
                     row["policy_tflops"] = sps / s["q"] * flops / 1e12
             rows.append(row)
-        return {"rows": rows, "query_gflop": flops / 1e9 if flops else None}
+        out = {"rows": rows, "query_gflop": flops / 1e9 if flops else None}
+        if spec.get("profile"):  # the first mode's program, profiled whole (physics, renderer, policy)
+            s, fn, args = progs[0]
+            out.update(variant=s["label"], batch=s["worlds"], dtype="bf16")
+            return _maybe_profile(spec, lambda: fn(*args), out)
+        return out
     return timed
 
 
@@ -841,6 +846,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
             second.append(C(f"roll_policy_{n_most}_q{q}_fused", me, dict(kind="rollout", modes=[
                 mode(f"physics+render+policy q={q}, fused decoder", n_most, mode="policy", q=q, fused=True)]),
                 mem=0.3))
+        # the q = 10 row profiled whole: its parts timed alone (physics, rendering, one query) add up to about
+        # 23 ms a step at 1,024 worlds against 27.3 measured (H100, 2026-12-25)
+        extras.append(C(f"roll_policy_{n_most}_q10_profile", me, dict(kind="rollout", profile=1, modes=[
+            mode("physics+render+policy q=10", n_most, mode="policy", q=10)]), mem=0.3))
         # 4096 worlds with the policy, alone on the card: a query's ResNet activations are tens of GB
         if big not in sc["worlds"]:
             second.append(C(f"roll_policy_{big}_q10", me, dict(kind="rollout", modes=[
