@@ -118,31 +118,42 @@ def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> 
     goal_table = ev.goal_table_for(cfg, env, args.text_encoder or runs[0].meta.get("text_encoder"))
     worlds = min(args.worlds or args.episodes, args.episodes)
     worlds = -(-worlds // len(devices)) * len(devices)  # every device gets the same number of worlds
-    # Videos come from the first compiled call; worlds may exceed the episodes (rounded up to the devices).
-    n_video = min(args.videos, args.episodes, worlds)
-    if n_video < args.videos:
-        print(f"videos: {n_video} (the first compiled call's episodes; raise --worlds or --episodes for more)")
     steps = min(args.steps or env.horizon, env.horizon)
     if args.steps and args.steps > env.horizon:  # every episode has ended by then: later steps change nothing
         print(f"--steps {args.steps}: {task} ends after {env.horizon} steps; running {env.horizon}")
-
-    gemms = gemm_options(args.cublas_gemms, worlds // len(devices))  # None: XLA's default GEMMs
-    run_fn = jit_over_devices(lambda p, s, k: rollout_seeds(
-        policy, p, env, k, stats_stack=s, steps=steps, query_every=args.query_every, ensemble=args.ensemble,
-        ensemble_m=args.ensemble_m, goal_table=goal_table, frames=n_video, sample_steps=args.ddim_steps),
-        n_args=3, devices=devices, compiler_options=gemms)
     keys = jax.random.split(jax.random.PRNGKey(args.seed), args.episodes)
-    chunks = [keys[i:i + worlds] for i in range(0, args.episodes, worlds)]
-    if len(chunks[-1]) < worlds:  # pad the last call to the compiled batch size, drop the extra results
-        pad = worlds - len(chunks[-1])
-        chunks[-1] = jax.numpy.concatenate([chunks[-1], jax.numpy.resize(keys, (pad,) + keys.shape[1:])])
+
+    def compile_for(worlds: int):
+        """(the rollout compiled for `worlds` worlds per call, its GEMM options, the videos it records)."""
+        # Videos come from the first compiled call; worlds may exceed the episodes (rounded up to the devices).
+        n_video = min(args.videos, args.episodes, worlds)
+        gemms = gemm_options(args.cublas_gemms, worlds // len(devices))  # None: XLA's default GEMMs
+        run_fn = jit_over_devices(lambda p, s, k: rollout_seeds(
+            policy, p, env, k, stats_stack=s, steps=steps, query_every=args.query_every, ensemble=args.ensemble,
+            ensemble_m=args.ensemble_m, goal_table=goal_table, frames=n_video, sample_steps=args.ddim_steps),
+            n_args=3, devices=devices, compiler_options=gemms)
+        print(f"compiling the rollout of {worlds} worlds x {len(runs)} run(s) on {jax.devices()[0].device_kind} ...")
+        compiled = run_fn.lower(params, stats, jax.numpy.resize(keys, (worlds,) + keys.shape[1:])).compile()
+        return compiled, gemms, n_video
+
     out_dir.mkdir(parents=True, exist_ok=True)  # an earlier report here no longer stands, even if this crashes
     ev.save_json(out_dir / "report.json", {"task": task, "episodes": args.episodes, "episodes_done": 0,
                                            "complete": False, "seed": args.seed, "runs": names})
     t0 = time.perf_counter()
-    print(f"compiling the rollout of {worlds} worlds x {len(runs)} run(s) on {jax.devices()[0].device_kind} ...")
-    compiled = run_fn.lower(params, stats, chunks[0]).compile()  # timed apart from the episodes
-    compile_s = time.perf_counter() - t0
+    measured = []  # (worlds per device, bytes) of each compiled rollout
+    while True:  # each pass that does not fit the device's memory recompiles for strictly fewer worlds
+        compiled, gemms, n_video = compile_for(worlds)
+        fit = _worlds_in_memory(args, compiled, params, stats, worlds, devices, measured)
+        if fit == worlds:
+            break
+        worlds = fit
+    compile_s = time.perf_counter() - t0  # timed apart from the episodes
+    if n_video < args.videos:
+        print(f"videos: {n_video} (the first compiled call's episodes; raise --worlds or --episodes for more)")
+    chunks = [keys[i:i + worlds] for i in range(0, args.episodes, worlds)]
+    if len(chunks[-1]) < worlds:  # pad the last call to the compiled batch size, drop the extra results
+        pad = worlds - len(chunks[-1])
+        chunks[-1] = jax.numpy.concatenate([chunks[-1], jax.numpy.resize(keys, (pad,) + keys.shape[1:])])
     results, first_frames = [], None
 
     def report_of(done: int, wall: float) -> tuple[dict, dict]:
@@ -151,7 +162,8 @@ def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> 
         return res, {
             "task": task, "episodes": args.episodes, "episodes_done": done, "complete": done == args.episodes,
             "seed": args.seed, "runs": names, "query_every": args.query_every, "ensemble": args.ensemble,
-            "ensemble_m": args.ensemble_m, "steps": steps, "compile_s": compile_s, "wall_s": wall,
+            "ensemble_m": args.ensemble_m, "steps": steps, "worlds_per_call": worlds, "compile_s": compile_s,
+            "wall_s": wall,
             "env_steps_per_s": len(runs) * len(results) * worlds * steps / wall,  # padded worlds ran too
             "summary": ev.summarize(res["success"], names), "progress_mean": res["progress"].mean(axis=1).tolist(),
             "diverged": res["diverged"].sum(axis=1).tolist(), "length_mean": res["length"].mean(axis=1).tolist(),
@@ -215,6 +227,31 @@ def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> 
                                           length, float(res["success"][s, e]), instruction)
     print(f"report: {out_dir / 'report.json'}")
     return summary
+
+
+def _worlds_in_memory(args, compiled, params, stats, worlds: int, devices, measured: list) -> int:
+    """`worlds` where the compiled rollout fits the device's memory (or the device reports no limit, as the
+    CPU), else fewer: the count XLA's memory analysis of the programs compiled so far (`measured`, appended
+    to) predicts to fit. With --worlds given, a warning naming that count (and `worlds`, as asked); without,
+    the caller recompiles for it."""
+    from ditjax import evaluation as ev
+    need, limit = ev.compiled_bytes(compiled), ev.device_memory_limit(devices[0])
+    if need is None or limit is None or need <= ev.MEMORY_MARGIN * limit:
+        return worlds
+    n_dev = len(devices)
+    measured.append((worlds // n_dev, need))
+    per_device = min(ev.worlds_that_fit(measured, ev.tree_bytes(params, stats), limit), worlds // n_dev - 1)
+    what = (f"the rollout of {worlds // n_dev} worlds per device needs {need / 2**30:.2f} GiB on each, over "
+            f"{ev.MEMORY_MARGIN:.0%} of the {limit / 2**30:.2f} GiB a device holds")
+    if per_device < 1:
+        raise SystemExit(f"{what}, and not even one world fits: use smaller images, fewer cameras or runs, or a "
+                         "larger device")
+    if args.worlds is not None:  # as asked: the analysis is a prediction, the allocator has the last word
+        print(f"warning: --worlds {args.worlds}: {what}; --worlds {per_device * n_dev} should fit (XLA's memory "
+              "analysis). Running as asked", file=sys.stderr)
+        return worlds
+    print(f"{what}: compiling for {per_device * n_dev} worlds per call")
+    return per_device * n_dev
 
 
 if __name__ == "__main__":

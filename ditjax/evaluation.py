@@ -350,6 +350,48 @@ def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_tab
     return evaluate
 
 
+# ----------------------------------------------------------------------------------------------- device memory
+
+# evaluate.py keeps a compiled rollout under this share of the device's allocator limit (fragmentation, the
+# other buffers of the process)
+MEMORY_MARGIN = 0.9
+
+
+def compiled_bytes(compiled) -> int | None:
+    """Bytes one call of a compiled program holds on each device at its peak: arguments, outputs and
+    temporaries, less the outputs that alias arguments (XLA's memory analysis); None where there is none."""
+    m = compiled.memory_analysis()
+    if m is None:
+        return None
+    return int(m.argument_size_in_bytes + m.output_size_in_bytes + m.temp_size_in_bytes - m.alias_size_in_bytes)
+
+
+def device_memory_limit(device) -> int | None:
+    """The allocator's limit in bytes on `device` (a GPU's); None where the device reports none (the CPU)."""
+    stats = device.memory_stats()
+    return int(stats["bytes_limit"]) if stats and "bytes_limit" in stats else None
+
+
+def tree_bytes(*trees) -> int:
+    """Bytes of every array in `trees`."""
+    return sum(int(np.prod(x.shape)) * jnp.dtype(x.dtype).itemsize for t in trees for x in jax.tree_util.tree_leaves(t))
+
+
+def worlds_that_fit(measured: list[tuple[int, int]], fixed: int, limit: int, margin: float = MEMORY_MARGIN) -> int:
+    """Worlds per device whose rollout should fit in `margin * limit` bytes, from the (worlds per device, bytes)
+    of the programs compiled so far. From one, the bytes beyond `fixed` (parameters, statistics) are taken to
+    grow in proportion to the worlds; from two or more, along the line through the last two, so a part that
+    does not grow with the worlds (the scene, the renderer's tables) counts once. 0 where not even one fits."""
+    (w2, n2) = measured[-1]
+    if len(measured) > 1 and measured[-2][0] != w2 and (measured[-2][1] - n2) / (measured[-2][0] - w2) > 0:
+        w1, n1 = measured[-2]
+        per_world = (n1 - n2) / (w1 - w2)
+        base = n2 - per_world * w2
+    else:
+        per_world, base = max(n2 - fixed, 1) / w2, fixed
+    return max(int((margin * limit - base) // per_world), 0)
+
+
 def save_json(path, obj) -> None:
     path = Path(path)
     tmp = path.with_name(f".{path.name}.tmp")

@@ -2,6 +2,7 @@
 
 import dataclasses
 import json
+import re
 import sys
 from pathlib import Path
 
@@ -118,6 +119,49 @@ def test_a_crash_keeps_the_episodes_already_done(run_dir, tmp_path, monkeypatch)
                        "--query-every", "2", "--videos", "0", "--devices", "1", "--out", str(out)])
     report = json.loads((out / "report.json").read_text())
     assert not report["complete"] and report["episodes_done"] == 0 and "per_episode" not in report
+
+
+def test_worlds_are_cut_to_what_fits_the_device_memory(run_dir, tmp_path, monkeypatch, capsys):
+    """With a device limit that the 2-world rollout just fits (XLA's memory analysis; the CPU reports no limit,
+    so the test sets one), an evaluation without --worlds compiles again for fewer worlds until it fits and
+    still runs every episode; with --worlds 4 it warns, naming a count that should fit, and runs as asked."""
+    from ditjax import evaluation as ev
+    seen = []  # (worlds, bytes) of every compiled rollout
+    real_bytes = ev.compiled_bytes
+
+    def spy(compiled):
+        seen.append((compiled.args_info[0][2].shape[0], real_bytes(compiled)))
+        return seen[-1][1]
+
+    monkeypatch.setattr(ev, "compiled_bytes", spy)
+    argv = ["--checkpoint", str(run_dir), "--episodes", "4", "--steps", "4", "--query-every", "2", "--videos", "0",
+            "--devices", "1"]
+    for w in ("2", "4"):  # no limit: as asked
+        assert evaluate.main(argv + ["--worlds", w, "--out", str(tmp_path / w)]) == 0
+    (w2, need2), (w4, need4) = seen
+    assert (w2, w4) == (2, 4) and need4 > need2  # the analysis grows with the worlds
+    # 2 worlds fit with half a world's bytes to spare (the growth is close to, not exactly, linear); 3 do not
+    limit = int((need2 + 0.25 * (need4 - need2)) / ev.MEMORY_MARGIN)
+    monkeypatch.setattr(ev, "device_memory_limit", lambda device: limit)
+    seen.clear()
+    assert evaluate.main(argv + ["--out", str(tmp_path / "auto")]) == 0
+    worlds = [w for w, _ in seen]
+    assert worlds[0] == 4 and worlds[-1] == 2 and all(a > b for a, b in zip(worlds, worlds[1:]))
+    assert seen[0][1] == need4 and seen[-1][1] == need2
+    assert "compiling for" in capsys.readouterr().out
+    report = json.loads((tmp_path / "auto" / "report.json").read_text())
+    assert report["complete"] and report["episodes_done"] == 4 and report["worlds_per_call"] == 2
+    two = json.loads((tmp_path / "2" / "report.json").read_text())
+    assert report["per_episode"] == two["per_episode"]  # the same program and episodes as --worlds 2
+    # --worlds given: a warning naming a count that should fit, then the run as asked
+    assert evaluate.main(argv + ["--worlds", "4", "--out", str(tmp_path / "explicit")]) == 0
+    assert re.search(r"warning: --worlds 4: the rollout of 4 worlds per device needs .* --worlds [23] should fit",
+                     capsys.readouterr().err)
+    assert json.loads((tmp_path / "explicit" / "report.json").read_text())["worlds_per_call"] == 4
+    # the estimate: in proportion beyond the parameters from one program, along a line from two
+    assert ev.worlds_that_fit([(8, 10_000)], fixed=2_000, limit=5_000, margin=1.0) == 3
+    assert ev.worlds_that_fit([(8, 10_000)], fixed=6_000, limit=5_000, margin=1.0) == 0
+    assert ev.worlds_that_fit([(8, 10_000), (4, 9_000)], fixed=2_000, limit=8_500, margin=1.0) == 2
 
 
 TWO_DEVICE_SCRIPT = """
