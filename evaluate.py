@@ -235,12 +235,13 @@ def _worlds_in_memory(args, compiled, params, stats, worlds: int, devices, measu
     to) predicts to fit. With --worlds given, a warning naming that count (and `worlds`, as asked); without,
     the caller recompiles for it."""
     from ditjax import evaluation as ev
+    from ditjax.data.dataset import device_bytes
     need, limit = ev.compiled_bytes(compiled), ev.device_memory_limit(devices[0])
     if need is None or limit is None or need <= ev.MEMORY_MARGIN * limit:
         return worlds
     n_dev = len(devices)
     measured.append((worlds // n_dev, need))
-    per_device = min(ev.worlds_that_fit(measured, ev.tree_bytes(params, stats), limit), worlds // n_dev - 1)
+    per_device = min(ev.worlds_that_fit(measured, device_bytes((params, stats)), limit), worlds // n_dev - 1)
     what = (f"the rollout of {worlds // n_dev} worlds per device needs {need / 2**30:.2f} GiB on each, over "
             f"{ev.MEMORY_MARGIN:.0%} of the {limit / 2**30:.2f} GiB a device holds")
     if per_device < 1:

@@ -372,11 +372,6 @@ def device_memory_limit(device) -> int | None:
     return int(stats["bytes_limit"]) if stats and "bytes_limit" in stats else None
 
 
-def tree_bytes(*trees) -> int:
-    """Bytes of every array in `trees`."""
-    return sum(int(np.prod(x.shape)) * jnp.dtype(x.dtype).itemsize for t in trees for x in jax.tree_util.tree_leaves(t))
-
-
 def worlds_that_fit(measured: list[tuple[int, int]], fixed: int, limit: int, margin: float = MEMORY_MARGIN) -> int:
     """Worlds per device whose rollout should fit in `margin * limit` bytes, from the (worlds per device, bytes)
     of the programs compiled so far. From one, the bytes beyond `fixed` (parameters, statistics) are taken to

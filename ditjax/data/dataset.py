@@ -334,9 +334,11 @@ def device_arrays(dataset: Dataset, goal_table=None) -> dict:
     return arrays
 
 
-def device_bytes(arrays: dict) -> int:
+def device_bytes(arrays) -> int:
+    """Bytes of every array in the pytree `arrays` (NumPy or JAX; a JAX array is not copied to the host)."""
     import jax
-    return sum(int(np.asarray(x).nbytes) for x in jax.tree_util.tree_leaves(arrays))
+    return sum(int(x.nbytes) if hasattr(x, "nbytes") else int(np.asarray(x).nbytes)
+               for x in jax.tree_util.tree_leaves(arrays))
 
 
 def gather(arrays: dict, idx_B, chunk: int) -> dict:
