@@ -568,6 +568,8 @@ def setup_rollout(spec):
     flops = (_policy_query_flops(first.get("image", 224), first.get("preset", "dit_release"), first.get("model", {}))
              if any("q" in s for s in spec["modes"]) else None)
 
+    from ditjax.evaluation import compiled_bytes
+
     def timed():
         rows = []
         for s, fn, args in progs:
@@ -576,7 +578,10 @@ def setup_rollout(spec):
             _ready(fn(*args))
             dt = time.perf_counter() - t0
             sps = s["worlds"] * s["steps"] / dt
-            row = {"mode": s["label"], "worlds": s["worlds"], "steps_s": sps, "ms_per_step": dt / s["steps"] * 1e3}
+            row = {"mode": s["label"], "worlds": s["worlds"], "steps_s": sps, "ms_per_step": dt / s["steps"] * 1e3,
+                   # XLA's memory analysis (what evaluate.py's memory check reads) beside the allocator's peak
+                   # (the worker's whole run so far: exact for the first mode, an upper bound after it)
+                   "compiled_gib": (compiled_bytes(fn) or float("nan")) / 2 ** 30, "peak_gib": _peak_gib()}
             if "q" in s:
                 row["q"] = s["q"]
                 if flops:
@@ -963,7 +968,8 @@ def write_tables(results, out: Path):
     (out / "rollout.md").write_text(note + markdown_table(roll, [
         ("mode", "mode"), ("worlds", "worlds"), ("steps_s", "env steps/s"), ("ms_per_step", "ms per control step"),
         ("policy_tflops", "policy TFLOP/s"), ("frac_peak", "fraction of bf16 peak"),
-        ("x_sequential", "x sequential")]) + "\n")
+        ("x_sequential", "x sequential"), ("compiled_gib", "XLA memory analysis GiB"),
+        ("peak_gib", "allocator peak GiB")]) + "\n")
     profs = [r for r in results if "profile" in r]
     if profs:
         (out / "profile.md").write_text("\n".join(profile_markdown(
