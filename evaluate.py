@@ -24,7 +24,9 @@ def parse_args(argv=None):
     p.add_argument("--episodes", type=int, default=100, help="episodes per run")
     p.add_argument("--seed", type=int, default=0, help="environment seed (episodes are shared across runs)")
     p.add_argument("--worlds", type=int, default=None,
-                   help="worlds simulated per compiled call (default: all episodes at once); lower it on CPU")
+                   help="worlds simulated per compiled call (default: all episodes at once, up to "
+                        "ditjax.evaluation.DEFAULT_WORLDS_PER_DEVICE = 4,096 per device, fewer where the compiled "
+                        "rollout would not fit the device's memory); lower it on CPU")
     p.add_argument("--devices", type=int, default=None,
                    help="split the worlds across this many local devices (default: all of them)")
     p.add_argument("--steps", type=int, default=None, help="control steps per episode (default: task horizon)")
@@ -116,7 +118,7 @@ def _evaluate_task(args, runs, params, stats, names, task, devices, out_dir) -> 
     env = envs.make(task, cameras=cfg.cameras, image_size=cfg.image_size)
     policy = make_policy(cfg)
     goal_table = ev.goal_table_for(cfg, env, args.text_encoder or runs[0].meta.get("text_encoder"))
-    worlds = min(args.worlds or args.episodes, args.episodes)
+    worlds = min(args.worlds or ev.DEFAULT_WORLDS_PER_DEVICE * len(devices), args.episodes)
     worlds = -(-worlds // len(devices)) * len(devices)  # every device gets the same number of worlds
     steps = min(args.steps or env.horizon, env.horizon)
     if args.steps and args.steps > env.horizon:  # every episode has ended by then: later steps change nothing

@@ -1,10 +1,12 @@
 """Issue 6, on a GPU: does evaluate.py's memory check (XLA's memory analysis of the compiled rollout against
 the allocator's limit) hold where the limit is real?
 
-    python benchmarks/memory_check.py [--episodes 8192] [--steps 20] [--query-every 10] [--out DIR]
+    python benchmarks/memory_check.py [--episodes N] [--steps 20] [--query-every 10] [--out DIR]
 
 Saves an untrained `dit_release` checkpoint (3 cameras, 224x224; the weights do not change the memory) and
-runs `evaluate.py` on it without --worlds, so every episode is asked for in one call. Every rollout compiled
+runs `evaluate.py` on it without --worlds and without its default cap (`DEFAULT_WORLDS_PER_DEVICE`), so every
+episode is asked for in one call. The default N is 1.25x the worlds that should fit (7.5 GiB per 1,024 worlds,
+H200, 2026-12-25): about 12,000 on an H100, 21,000 on an H200. Every rollout compiled
 on the way is logged with the bytes the analysis gives it; after the run, the allocator's peak is read. The
 check holds where the program that ran was predicted to fit (under `MEMORY_MARGIN` of the limit), ran
 without running out of memory, and peaked near its prediction.
@@ -27,7 +29,7 @@ sys.path.insert(0, str(ROOT))
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--episodes", type=int, default=8192)
+    p.add_argument("--episodes", type=int, default=None)
     p.add_argument("--steps", type=int, default=20)
     p.add_argument("--query-every", type=int, default=10)
     p.add_argument("--task", default="aloha_transfer_cube")
@@ -64,6 +66,9 @@ def main(argv=None) -> int:
 
     ev.compiled_bytes = spy
     limit = ev.device_memory_limit(jax.devices()[0])
+    if a.episodes is None:
+        a.episodes = int(1.25 * ev.MEMORY_MARGIN * limit / (7.5 * 2 ** 30 / 1024)) if limit else 2
+    ev.DEFAULT_WORLDS_PER_DEVICE = a.episodes  # all at once: the memory check, not the cap, has to act
     status, error = "ok", None
     try:
         rc = evaluate.main(["--checkpoint", str(run), "--episodes", str(a.episodes), "--steps", str(a.steps),

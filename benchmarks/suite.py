@@ -84,9 +84,9 @@ def _apply_variant(spec):
     if spec.get("stem") == "s2d_2x2_inference":  # inference on the 2x2 space-to-depth stem (before 2026-12-25)
         from ditjax import vision
         vision.STEM_PHASES = False
-    if spec.get("stem") == "phases_train":  # training through the phase stem too (vision.STEM_PHASES_TRAIN)
+    if spec.get("stem") == "s2d_2x2_train":  # training on the 2x2 space-to-depth stem (before 2026-12-25, 30th)
         from ditjax import vision
-        vision.STEM_PHASES_TRAIN = True
+        vision.STEM_PHASES_TRAIN = False
     if spec.get("stem") == "s2d_12ch":  # space-to-depth stem without the zero channel (before the seventh session)
         from ditjax import vision
         vision.STEM_PAD_CHANNELS = False
@@ -795,7 +795,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_gn_custom_vjp", " (GroupNorm hand-written backward)", gn="custom_vjp"),
                   train_bf16("train_bf16_direct_stem", " (direct 7x7 stem conv)", stem="direct"),
                   train_bf16("train_bf16_stem_12ch", " (space-to-depth stem, 12 channels)", stem="s2d_12ch"),
-                  train_bf16("train_bf16_stem_phases", " (phase stem, as at inference)", stem="phases_train"),
+                  train_bf16("train_bf16_stem_2x2", " (2x2 space-to-depth stem, no phase stem)",
+                             stem="s2d_2x2_train"),
                   train_bf16("train_bf16_reduce_window_pool", " (reduce_window max pool)", pool="reduce_window"),
                   train_bf16("train_bf16_autodiff_pool", " (nine-slice max pool, autodiff backward)",
                              pool="nine_slice_autodiff"),

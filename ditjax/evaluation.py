@@ -352,6 +352,13 @@ def make_periodic_eval(policy, meta: dict, *, task: str, episodes: int, goal_tab
 
 # ----------------------------------------------------------------------------------------------- device memory
 
+# evaluate.py's worlds per call without --worlds: all episodes, up to this many per device. A 3-camera
+# `dit_release` rollout at 224x224 holds about 7.3 MB a world (7.50 GiB at 1,024 worlds, XLA's memory analysis;
+# the allocator's peak 7.53 GiB; H200, 2026-12-25), so 4,096 fit an H100's 80 GB; larger programs also take
+# long to compile (32,768 worlds had not compiled after 280 s there), and 4,096 worlds already run physics at
+# 2.1x the rate of 1,024.
+DEFAULT_WORLDS_PER_DEVICE = 4096
+
 # evaluate.py keeps a compiled rollout under this share of the device's allocator limit (fragmentation, the
 # other buffers of the process)
 MEMORY_MARGIN = 0.9

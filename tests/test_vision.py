@@ -575,12 +575,15 @@ def test_tokenizer_inference_form_matches_training_form(params, monkeypatch):
         eqns = jax.make_jaxpr(lambda q, v: vision.resnet18_stem(q, v, inference))(p, x).jaxpr.eqns
         return [e.invars[1].aval.shape for e in eqns if e.primitive.name == "conv_general_dilated"]
     x = jax.random.normal(jax.random.PRNGKey(5), (B, 16, 16, 3))
+    assert vision.STEM_PHASES_TRAIN  # the default: training on the phases, any batch
+    assert stem_kernels(x[:B - 1], inference=False) == [(3, 3, 48, 256)]
+    assert stem_kernels(jnp.zeros((2, 18, 18, 3)), inference=False) == [(4, 4, 16, 64)]  # not multiples of 4
+    monkeypatch.setattr(vision, "STEM_PHASES_TRAIN", False)
     assert stem_kernels(x) == [(3, 3, 48, 256)]                   # the phase stem
     assert stem_kernels(x, inference=False) == [(4, 4, 16, 64)]   # training: the 2x2 form
     assert stem_kernels(x[:B - 1]) == [(4, 4, 16, 64)]            # below the batch threshold
     assert stem_kernels(jnp.zeros((B, 18, 18, 3))) == [(4, 4, 16, 64)]  # even sides, not multiples of 4
     monkeypatch.setattr(vision, "STEM_PHASES_TRAIN", True)
-    assert stem_kernels(x[:B - 1], inference=False) == [(3, 3, 48, 256)]  # training on the phases, any batch
     monkeypatch.setattr(vision, "STEM_PHASES", False)  # the master switch: off for inference and training
     assert stem_kernels(x) == [(4, 4, 16, 64)] and stem_kernels(x, inference=False) == [(4, 4, 16, 64)]
 
