@@ -486,6 +486,9 @@ def setup_latency_ref(spec):
     return timed
 
 
+_EXPERT_STARTS = {}  # (task, start, steps, worlds) -> (the expert's states at `start`, its next actions)
+
+
 def _rollout_program(spec):
     """(compiled fn, args, worlds, steps) for one rollout mode."""
     import jax
@@ -511,15 +514,24 @@ def _rollout_program(spec):
         start = spec.get("start", 200)
         if start + steps > env.horizon:
             raise ValueError(f"physics_expert: start {start} + steps {steps} exceeds {task}'s {env.horizon} steps")
-        traj, _ = experts.run_episodes(env, keys)
-        acts = jnp.asarray(traj["actions"]).transpose(1, 0, 2)  # [T, B, A]
-        k_reset = jax.vmap(lambda k: jax.random.split(k)[0])(keys)  # the expert's resets (experts._rollout_fn)
 
         def play(s, a_TBA):
             return jax.lax.scan(lambda s, a: (jax.vmap(lambda st, x: env.step(st, x, render=False))(s, a), None),
                                 s, a_TBA)[0]
-        s_start = jax.jit(lambda k, a: play(jax.vmap(env.reset)(k), a))(k_reset, acts[:start])
-        window = acts[start:start + steps]
+        # The expert's episodes and the states at `start` once, for the case's largest world count; smaller
+        # counts take its first worlds (one expert program and one replay to `start` compiled, not one per count)
+        big = max(n, spec.get("expert_worlds", n))
+        memo = (task, start, steps, big)
+        if memo not in _EXPERT_STARTS:
+            big_keys = jax.random.split(jax.random.PRNGKey(0), big)
+            traj, _ = experts.run_episodes(env, big_keys)
+            acts = jnp.asarray(traj["actions"]).transpose(1, 0, 2)  # [T, B, A]
+            k_reset = jax.vmap(lambda k: jax.random.split(k)[0])(big_keys)  # the expert's resets (_rollout_fn)
+            s_big = jax.jit(lambda k, a: play(jax.vmap(env.reset)(k), a))(k_reset, acts[:start])
+            _EXPERT_STARTS[memo] = (s_big, acts[start:start + steps])
+        s_big, window_big = _EXPERT_STARTS[memo]
+        s_start = jax.tree_util.tree_map(lambda x: x[:n], s_big)
+        window = window_big[:, :n]
         return jax.jit(lambda s, a: play(s, a).success).lower(s_start, window).compile(), (s_start, window)
     env = envs.make(task, cameras=ROLLOUT_CAMS, image_size=(size, size))
     if mode == "render":
@@ -835,8 +847,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
             mode("physics", n, mode="physics") for n in sc["physics_worlds"]]), mem=0.05))
         # physics under the expert's actions in mid-episode (grasps, contacts), beside the held pose's rows
         extras.append(C("roll_physics_expert", me, dict(kind="rollout", modes=[
-            mode("physics, expert actions from step 200", n, mode="physics_expert", start=200)
-            for n in sc["physics_worlds"]]), mem=0.05))
+            mode("physics, expert actions from step 200", n, mode="physics_expert", start=200,
+                 expert_worlds=max(sc["physics_worlds"])) for n in sc["physics_worlds"]]), mem=0.05))
         second.append(C("roll_physics_render", me, dict(kind="rollout", modes=[
             mode("physics+render (3 cams)", n, mode="render") for n in sc["worlds"]]), mem=0.1))
         big = max(sc["physics_worlds"])  # beyond the policy's world counts: 4096 worlds
