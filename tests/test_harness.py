@@ -107,9 +107,12 @@ def test_rollout_table_compares_each_row_with_the_sequential_loop_at_its_query_r
     suite.write_tables([{"bf16_tflops": 624.0}, {"rows": rows, "query_gflop": 56.2}], tmp_path)
     table = (tmp_path / "rollout.md").read_text()
     lines = {ln.split("|")[1].strip(): ln for ln in table.splitlines() if ln.startswith("| ")}
-    ratio = {k: float(v.strip().rstrip("|").split("|")[-1]) for k, v in lines.items() if k not in ("mode", "---")}
+    cells = {k: [c.strip() for c in v.strip().strip("|").split("|")] for k, v in lines.items()}
+    col = cells["mode"].index("x sequential")
+    ratio = {k: float(v[col]) for k, v in cells.items() if k not in ("mode", "---")}
     assert ratio == {"physics": 20.0, "physics+render+policy q=1": 10.0, "physics+render+policy q=10": 10.0,
                      "sequential C loop + policy q=1": 1.0, "sequential C loop + policy q=10": 1.0}
+    assert "XLA memory analysis GiB" in cells["mode"] and "allocator peak GiB" in cells["mode"]
     assert "| 0.1 |" in lines["physics+render+policy q=1"]          # 62.4 of the 624 TFLOP/s measured in the call
 
 
