@@ -57,12 +57,12 @@ def main(argv=None) -> int:
                               "task": a.task, "instructions": list(env.instructions), "text_encoder": None})
     del state
 
-    seen = []  # (None, bytes) of every compiled rollout; evaluate.py's log names their worlds
+    seen = []  # the analysed bytes of every compiled rollout, in order (evaluate.py's log names their worlds)
     real = ev.compiled_bytes
 
     def spy(compiled):
-        seen.append((None, real(compiled)))
-        return seen[-1][1]
+        seen.append(real(compiled))
+        return seen[-1]
 
     ev.compiled_bytes = spy
     limit = ev.device_memory_limit(jax.devices()[0])
@@ -81,13 +81,13 @@ def main(argv=None) -> int:
     worlds = json.loads(report_path.read_text())["worlds_per_call"] if report_path.exists() else None
     result = {"device": jax.devices()[0].device_kind, "episodes": a.episodes, "steps": a.steps,
               "query_every": a.query_every, "limit_gib": limit / 2 ** 30 if limit else None,
-              "margin": ev.MEMORY_MARGIN, "compiled_gib": [b / 2 ** 30 if b else None for _, b in seen],
+              "margin": ev.MEMORY_MARGIN, "compiled_gib": [b / 2 ** 30 if b else None for b in seen],
               "worlds_per_call": worlds, "peak_gib": peak / 2 ** 30 if peak else None, "status": status,
               "error": error, "rc": rc}
-    if seen and seen[-1][1] and peak:
-        result["peak_over_prediction"] = peak / seen[-1][1]
+    if seen and seen[-1] and peak:
+        result["peak_over_prediction"] = peak / seen[-1]
     a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "memory_check.json").write_text(json.dumps(result, indent=1))
+    ev.save_json(a.out / "memory_check.json", result)
     lines = [f"# evaluate.py's memory check on {result['device']}", "",
              f"{a.episodes} episodes of {a.task}, {a.steps} steps, query every {a.query_every}, no --worlds; "
              f"allocator limit {result['limit_gib']} GiB, margin {ev.MEMORY_MARGIN}", "",

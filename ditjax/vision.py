@@ -281,9 +281,9 @@ def stem_conv_s2d(params, x):
 # blocks (48 channels), which tensor-core kernels run well. The 2x2 form's 4x4 conv over 16 channels took 3.2 ms
 # per camera at 1,024 worlds (H100, 2026-12-25: 77 TFLOP/s, 9.5 ms of a 163 ms query). H200, 2026-12-25: a
 # 1,024-world query 171.9 against 177.2 ms, the rollout 5,823 against 5,690 env steps/s; batch 64 unchanged
-# (18.25 / 18.18 ms); batch 1 5.88 against 5.68 ms (24 more kernels), hence the threshold (the crossing between
-# 64 and 1,024 is not measured; those rows pooled with zeros for padding, a maximum chain equal to `_phase_pool`'s
-# forward). Batch 256 (H200, 2026-12-25, thirtieth session): 49.18 against 50.04 ms, so the threshold stays.
+# (18.25 / 18.18 ms); batch 1 5.88 against 5.68 ms (24 more kernels), hence the threshold (those rows pooled with
+# zeros for padding, a maximum chain equal to `_phase_pool`'s forward). Batch 256 (H200, 2026-12-25, thirtieth
+# session): 49.18 against 50.04 ms, so the crossing lies between 64 and 256 and the threshold stays.
 # Training takes the phase stem too (any batch) with STEM_PHASES_TRAIN: the `dit_release` bf16 step at batch 150
 # 52.89 against 54.64 ms, back to back 48.06 against 49.23 (H200, 2026-12-25, same call; suite cases
 # `train_ours_bf16` / `train_bf16_stem_2x2`).
