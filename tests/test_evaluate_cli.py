@@ -141,13 +141,13 @@ def test_worlds_are_cut_to_what_fits_the_device_memory(run_dir, tmp_path, monkey
     (w2, need2), (w4, need4) = seen
     assert (w2, w4) == (2, 4) and need4 > need2  # the analysis grows with the worlds
     # without --worlds: all episodes, up to DEFAULT_WORLDS_PER_DEVICE (the same program and episodes as --worlds 2)
+    cap = ev.DEFAULT_WORLDS_PER_DEVICE
     monkeypatch.setattr(ev, "DEFAULT_WORLDS_PER_DEVICE", 2)
     assert evaluate.main(argv + ["--out", str(tmp_path / "capped")]) == 0
     capped = json.loads((tmp_path / "capped" / "report.json").read_text())
     assert capped["worlds_per_call"] == 2 and capped["complete"] and capped["episodes_done"] == 4
     assert capped["per_episode"] == json.loads((tmp_path / "2" / "report.json").read_text())["per_episode"]
-    monkeypatch.setattr(ev, "DEFAULT_WORLDS_PER_DEVICE", 4096)
-    seen.clear()
+    monkeypatch.setattr(ev, "DEFAULT_WORLDS_PER_DEVICE", cap)
     # 2 worlds fit with half a world's bytes to spare (the growth is close to, not exactly, linear); 3 do not
     limit = int((need2 + 0.25 * (need4 - need2)) / ev.MEMORY_MARGIN)
     monkeypatch.setattr(ev, "device_memory_limit", lambda device: limit)
