@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -316,6 +317,95 @@ def summarize_kernels(events, iters: int, wall_s: float, top: int = 20) -> dict:
                     for n, (ns, c) in ranked]}
 
 
+_HLO_INSTR = re.compile(r"^\s*(?:ROOT\s+)?%(?P<name>[\w.\-]+) = (?P<shape>.+?) (?P<op>[a-z][\w\-]*)\(")
+_HLO_SKIP = {"parameter", "constant", "broadcast", "bitcast", "tuple", "get-tuple-element", "iota"}
+
+
+def _hlo_frames(text: str) -> dict[int, list[tuple[str, str, int]]]:
+    """An optimised module's StackFrames section -> {frame id: [(file, function, line), ...] innermost first}.
+    A frame's parent_frame_id is one more than the parent's id; 0 means none (checked on nested functions)."""
+    sections, cur = {}, None
+    for line in text.splitlines():
+        if line in ("FileNames", "FunctionNames", "FileLocations", "StackFrames"):
+            cur = sections.setdefault(line, {})
+        elif cur is not None and line[:1].isdigit():
+            k, v = line.split(" ", 1)
+            cur[int(k)] = v
+        elif line.startswith("%") or line.startswith("ENTRY"):
+            break
+    files = {k: v.strip('"') for k, v in sections.get("FileNames", {}).items()}
+    funcs = {k: v.strip('"') for k, v in sections.get("FunctionNames", {}).items()}
+    locs, frames = {}, {}
+    for k, v in sections.get("FileLocations", {}).items():
+        f = dict(kv.split("=") for kv in v.strip("{}").split())
+        locs[k] = (files.get(int(f["file_name_id"]), "?"), funcs.get(int(f["function_name_id"]), "?"), int(f["line"]))
+    raw = {k: dict(kv.split("=") for kv in v.strip("{}").split()) for k, v in sections.get("StackFrames", {}).items()}
+    for k in raw:
+        chain, seen, f = [], set(), k
+        while f in raw and f not in seen and len(chain) < 8:
+            seen.add(f)
+            chain.append(locs.get(int(raw[f]["file_location_id"]), ("?", "?", 0)))
+            f = int(raw[f]["parent_frame_id"]) - 1
+        frames[k] = chain
+    return frames
+
+
+def hlo_fusion_sources(text: str, package: str = "ditjax") -> dict[str, dict]:
+    """Where each fusion of an optimised HLO module (`compiled.as_text()`) comes from, so a kernel profile's
+    fusion names (`loop_select_fusion_1`) can be read as code: {instruction name: {"shape", "ops" (the fused
+    computation's opcodes by count, bookkeeping ops left out), "source" (the `package` lines its instructions
+    were traced from, most instructions first, as "file.py:line function"), "backward" (its JAX op is under a
+    transpose: the backward pass)}}."""
+    frames = _hlo_frames(text)
+    comps, cur, calls = {}, None, {}
+    for line in text.splitlines():
+        if not line.startswith(" ") and line.rstrip().endswith("{") and (line.startswith("%") or
+                                                                         line.startswith("ENTRY")):
+            cur = comps.setdefault(line.split()[1 if line.startswith("ENTRY") else 0].lstrip("%"), [])
+            continue
+        if line.startswith("}"):
+            cur = None
+            continue
+        m = _HLO_INSTR.match(line)
+        if cur is None or not m:
+            continue
+        sf = re.search(r"stack_frame_id=(\d+)", line)
+        cur.append((m["op"], int(sf.group(1)) if sf else None))
+        c = re.search(r"calls=%([\w.\-]+)", line)
+        if m["op"] == "fusion" and c:
+            opn = re.search(r'op_name="([^"]*)"', line)
+            calls[m["name"]] = (m["shape"], c.group(1), opn.group(1) if opn else "")
+    out = {}
+    for name, (shape, comp, op_name) in calls.items():
+        ops, where = {}, {}
+        for op, sf in comps.get(comp, []):
+            if op not in _HLO_SKIP:
+                ops[op] = ops.get(op, 0) + 1
+            chain = frames.get(sf, []) if sf else []
+            inner = next(((f, fn, ln) for f, fn, ln in chain if package in f.replace("\\", "/").split("/")), None)
+            if inner:
+                key = f"{Path(inner[0]).name}:{inner[2]} {inner[1]}"
+                where[key] = where.get(key, 0) + 1
+        out[name] = {"shape": shape.split("{")[0] if not shape.startswith("(") else shape,
+                     "ops": dict(sorted(ops.items(), key=lambda kv: -kv[1])),
+                     "source": [k for k, _ in sorted(where.items(), key=lambda kv: -kv[1])],
+                     "backward": "transpose(" in op_name}
+    return out
+
+
+def annotate_kernels(prof: dict, hlo_text: str) -> dict:
+    """Adds a "source" entry to each of a kernel profile's top kernels that is an XLA fusion of `hlo_text`:
+    its output shape, its three most frequent ops and the ditjax lines it was traced from."""
+    info = hlo_fusion_sources(hlo_text)
+    for row in prof.get("top", []):
+        f = info.get(row["kernel"])
+        if f:
+            ops = ", ".join(f"{k} x{v}" if v > 1 else k for k, v in list(f["ops"].items())[:3])
+            row["source"] = (f"{'bwd' if f['backward'] else 'fwd'} {f['shape']}; {ops}; "
+                             + " / ".join(f["source"][:2]))
+    return prof
+
+
 def profile_markdown(title: str, prof: dict) -> str:
     head = (f"### {title}\n\nper call: wall {prof['wall_ms']:.2f} ms, GPU busy {prof['busy_ms']:.2f} ms "
             f"({prof['busy_ms'] / max(prof['wall_ms'], 1e-9):.0%}), {prof['kernels_per_call']:.0f} kernels")
@@ -327,6 +417,8 @@ def profile_markdown(title: str, prof: dict) -> str:
     cls = markdown_table([{"class": k, "ms": v, "share": v / max(prof['busy_ms'], 1e-9), "n": counts.get(k, "")}
                           for k, v in prof["classes"].items()], [("class", "kernel class"), ("ms", "ms/call"),
                                                                  ("share", "of busy"), ("n", "launches/call")])
-    top = markdown_table(prof["top"], [("kernel", "kernel"), ("class", "class"), ("ms", "ms/call"),
-                                       ("calls", "launches/call")])
+    cols = [("kernel", "kernel"), ("class", "class"), ("ms", "ms/call"), ("calls", "launches/call")]
+    if any("source" in r for r in prof["top"]):
+        cols.append(("source", "HLO fusion: shape; ops; traced from"))
+    top = markdown_table(prof["top"], cols)
     return head + cls + "\n\n" + top + "\n"

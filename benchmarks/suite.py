@@ -132,12 +132,17 @@ def _use_pallas_ffn(which):
     dit_decoder.ffn = ffn
 
 
-def _maybe_profile(spec, fn, result):
-    """With spec["profile"] = N: N more calls under the profiler; the kernel summary goes in the result."""
+def _maybe_profile(spec, fn, result, compiled=None):
+    """With spec["profile"] = N: N more calls under the profiler; the kernel summary goes in the result. With
+    the `compiled` program, its top kernels that are XLA fusions name the code they were traced from, and
+    spec["profile_top"] (default 20) sets how many are listed."""
     if spec.get("profile"):
         import tempfile
-        from common import kernel_profile
-        result["profile"] = kernel_profile(fn, spec["profile"], tempfile.mkdtemp(prefix="ditjax_prof_"))
+        from common import annotate_kernels, kernel_profile
+        result["profile"] = kernel_profile(fn, spec["profile"], tempfile.mkdtemp(prefix="ditjax_prof_"),
+                                           top=spec.get("profile_top", 20))
+        if compiled is not None:
+            annotate_kernels(result["profile"], compiled.as_text())
     return result
 
 
@@ -202,7 +207,8 @@ def setup_train_ours(spec):
             "impl": "ditjax", "preset": spec["preset"] + spec.get("label", ""), "dtype": spec["dtype"], "image": size,
             "batch": batch, "ms": ms, "p90_ms": float(np.percentile(t, 90)) * 1e3, "ms_b2b": b2b,
             "samples_s": batch / (ms / 1e3),
-            "gflop": flops / 1e9, "params_m": ditjax.count_params(state.params) / 1e6, "peak_gib": _peak_gib()})
+            "gflop": flops / 1e9, "params_m": ditjax.count_params(state.params) / 1e6, "peak_gib": _peak_gib()},
+            compiled=step)
     return timed
 
 
@@ -312,9 +318,10 @@ def setup_train_part(spec):
     def timed():
         t = time_calls(lambda: fn(*args), spec.get("iters", 20), warmup=3, sync=_ready)
         ms = float(np.median(t)) * 1e3
-        return {"impl": "ditjax", "preset": f"{spec['preset']}: {spec['part']} fwd+bwd only", "dtype": "bf16",
-                "image": size, "batch": batch, "ms": ms, "samples_s": batch / (ms / 1e3), "gflop": flops / 1e9,
-                "peak_gib": _peak_gib()}
+        return _maybe_profile(spec, lambda: fn(*args), {
+            "impl": "ditjax", "preset": f"{spec['preset']}: {spec['part']} fwd+bwd only", "dtype": "bf16",
+            "image": size, "batch": batch, "ms": ms, "samples_s": batch / (ms / 1e3), "gflop": flops / 1e9,
+            "peak_gib": _peak_gib()}, compiled=fn)
     return timed
 
 
@@ -701,7 +708,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         return C(name, me, dict(kind="latency_ours", preset=pre, image=img, batch=batch, dtype=dtype,
                                 variant=variant, model=sc["model"], **kw), mem=mem or (0.03 if batch == 1 else 0.06), env=env or {})
     # Cases that both the train/latency groups and the profile group run, defined once.
-    train_main = train_bf16("train_ours_bf16", profile=5)
+    train_main = train_bf16("train_ours_bf16", profile=5, profile_top=40)
     train_no_triton = train_bf16("train_ours_bf16_no_triton_gemm", label=" (no Triton GEMMs)", env=NO_TRITON_GEMM,
                                  profile=5)
     lat_b1 = {c.name: c for c in [lat("lat_b1_plain", 1, "bf16", "plain loop", plan=False),
@@ -772,7 +779,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         extras += [C("train_ours_f32", me, dict(kind="train_ours", preset=pre, dtype="f32", batch=sc["batch"],
                                                 image=img), mem=0.35)]
         extras += [C(f"train_part_{part}", me, dict(kind="train_part", part=part, preset=pre, batch=sc["batch"],
-                                                    image=img), mem=0.15) for part in ("tokenizers", "noise_net")]
+                                                    image=img, profile=5, profile_top=40), mem=0.15)
+                   for part in ("tokenizers", "noise_net")]
     if "latency" in groups:
         second += list(lat_b1.values())
         second += [lat("lat_b1_cudnn", 1, "bf16", "plan + cuDNN attention", attention="cudnn"),

@@ -167,3 +167,26 @@ def test_query_flop_split_parts_add_up_and_only_the_decoder_scales_with_the_ddim
         assert abs(s["tokenizers"] + s["encoder"] + s["decoder"] - s["total"]) < 1e-9 * s["total"]
     assert four["tokenizers"] == two["tokenizers"] and four["encoder"] == two["encoder"]
     assert abs(four["decoder"] - 2 * two["decoder"]) < 1e-9 * four["decoder"]
+
+
+def test_hlo_fusion_sources_name_the_lines_a_fusion_was_traced_from():
+    """A kernel profile's fusion names read as code: the GroupNorm fusions of a compiled gradient point at
+    nn.py's GroupNorm lines, the backward ones are marked, and a profile row with that name gets the source."""
+    from common import annotate_kernels, hlo_fusion_sources
+    from ditjax import nn
+    p = nn.group_norm_init(8)
+    grad = jax.jit(jax.grad(lambda p, x: jnp.sum(nn.group_norm(p, x, groups=2, relu=True) ** 2)))
+    text = grad.lower(p, jnp.ones((2, 4, 4, 8))).compile().as_text()
+    info = hlo_fusion_sources(text)
+    assert info, "the compiled gradient has fusions"
+    sources = [s for f in info.values() for s in f["source"]]
+    assert sources and all(s.startswith("nn.py:") for s in sources)
+    assert any("_group_norm_stats" in s for s in sources)
+    assert {f["backward"] for f in info.values()} == {True, False}  # the forward's statistics and the backward
+    name, f = next(iter(info.items()))
+    assert all(op not in f["ops"] for op in ("parameter", "constant")) and sum(f["ops"].values()) > 0
+    prof = annotate_kernels({"top": [{"kernel": name, "ms": 1.0}, {"kernel": "sm90_xmma_fprop", "ms": 2.0}]}, text)
+    assert prof["top"][0]["source"].startswith(("fwd ", "bwd ")) and f["shape"] in prof["top"][0]["source"]
+    assert "source" not in prof["top"][1]                                    # a library kernel has no fusion
+    table = profile_markdown("t", dict(summarize_kernels([], 1, 1e-3), top=prof["top"]))
+    assert "traced from" in table and "nn.py:" in table
