@@ -104,6 +104,8 @@ def _apply_variant(spec):
     if spec.get("pool") == "interior_pad_backward":  # the hand-written backward as first built (sixth session)
         from ditjax import vision
         vision.POOL_BACKWARD = "interior_pad"
+    if spec.get("dropout_bits"):  # "threefry" (JAX's bernoulli) or "hash" (nn.hash_bits)
+        nn.DROPOUT_BITS = spec["dropout_bits"]
 
 
 PALLAS_FFN_TILES = {"pallas_fc1": dict(bm=128, bn=256, bk=64, warps=8, stages=3, form="exp"),
@@ -178,7 +180,7 @@ def setup_train_ours(spec):
     from ditjax import train as T
     size = spec.get("image", 224)
     over = dict(RELEASE, image_size=(size, size), compute_dtype="bfloat16" if spec["dtype"] == "bf16" else "float32")
-    cfg = ditjax.PolicyConfig.preset(spec["preset"], **over)
+    cfg = ditjax.PolicyConfig.preset(spec["preset"], **over, **spec.get("cfg", {}))
     policy = ditjax.make_policy(cfg)
     batch = spec["batch"]
     tcfg = T.TrainConfig(steps=100_000, batch_size=batch, augment=spec.get("augment", False),
@@ -822,7 +824,12 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                              pool="nine_slice_autodiff"),
                   train_bf16("train_bf16_interior_pad_pool", " (max pool backward as interior-padded copies)",
                              pool="interior_pad_backward"),
-                  train_bf16("train_bf16_per_leaf_opt", " (per-leaf AdamW moments)", flat_opt=False)]
+                  train_bf16("train_bf16_per_leaf_opt", " (per-leaf AdamW moments)", flat_opt=False),
+                  train_bf16("train_bf16_dropout_threefry", " (dropout masks from Threefry)", dropout_bits="threefry"),
+                  train_bf16("train_bf16_dropout_hash", " (dropout masks from nn.hash_bits)", dropout_bits="hash"),
+                  # what all dropout costs: none at all (the attention then takes the fused, dropout-free path)
+                  train_bf16("train_bf16_no_dropout", " (no dropout: a bound, not the model)",
+                             cfg=dict(dropout=0.0, token_dropout=0.0, proprio_dropout=0.0))]
         graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
                                "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
         first += [lat_b1["lat_b1_default"], lat_b1["lat_b1_plain"], lat_b1["lat_b1_unroll"], lat_b1["lat_b1_vmapcams"],

@@ -266,13 +266,52 @@ def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5, relu: 
 
 # ----------------------------------------------------------------------------------------------- dropout
 
+# Where dropout's keep masks come from: "threefry" (jax.random.bernoulli on the key: JAX's Threefry-2x32, 20
+# rounds, about 120 integer operations per element) or "hash" (`hash_bits`: two rounds of a 32-bit integer
+# finaliser over the element's index, keyed by the key's two words: about 18 operations per element). Both are
+# a pure function of (key, shape), so vmap over keys and recomputation give the same masks; the masks differ
+# between the two. A process-wide switch, so benchmarks can compare both.
+DROPOUT_BITS = "threefry"
+
+
+def _fmix32(h):
+    """MurmurHash3's 32-bit finaliser (full avalanche: each input bit flips each output bit with p ~ 1/2)."""
+    h = h ^ (h >> 16)
+    h = h * jnp.uint32(0x85EBCA6B)
+    h = h ^ (h >> 13)
+    h = h * jnp.uint32(0xC2B2AE35)
+    return h ^ (h >> 16)
+
+
+def hash_bits(key, shape) -> jax.Array:
+    """uint32 bits of `shape` as a counter-based hash: element n gets fmix32(fmix32(n * phi + k0) ^ k1), with
+    (k0, k1) the key's two words (a raw uint32[2] key or a typed threefry key) and phi = 0x9E3779B9. An
+    elementwise function of the index, so XLA computes it inside the consumer's fusion."""
+    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
+    data = data.reshape(-1).astype(jnp.uint32)
+    if data.shape[0] < 2:
+        raise ValueError(f"hash_bits: a key of at least two uint32 words is needed, got shape {key.shape}")
+    n = math.prod(shape)
+    if n >= 2 ** 32:
+        raise ValueError(f"hash_bits: {n} elements do not fit a 32-bit counter")
+    index = jax.lax.iota(jnp.uint32, n).reshape(shape)
+    return _fmix32(_fmix32(index * jnp.uint32(0x9E3779B9) + data[0]) ^ data[1])
+
+
 def dropout(x, rate: float, *, key=None, train: bool = False):
-    """Inverted dropout; identity unless train and rate > 0 (then `key` is required)."""
+    """Inverted dropout; identity unless train and rate > 0 (then `key` is required). The mask's source:
+    DROPOUT_BITS."""
     if not train or rate == 0.0:
         return x
     if key is None:
         raise ValueError("dropout: train=True with rate > 0 needs a PRNG key")
-    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    if DROPOUT_BITS == "hash":
+        # keep where bits < (1 - rate) * 2^32: P(keep) = 1 - rate to within 2^-32
+        keep = hash_bits(key, x.shape) < jnp.uint32(min(round((1.0 - rate) * 2 ** 32), 2 ** 32 - 1))
+    elif DROPOUT_BITS == "threefry":
+        keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
+    else:
+        raise ValueError(f"nn.DROPOUT_BITS must be 'threefry' or 'hash', got {DROPOUT_BITS!r}")
     return jnp.where(keep, x / (1.0 - rate), 0).astype(x.dtype)
 
 

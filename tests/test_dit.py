@@ -182,3 +182,59 @@ def test_layers_initialised_in_one_vmapped_trace_equal_one_by_one():
             assert all(np.array_equal(x, y) for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b)))
     first = dit.init(jax.random.PRNGKey(0), CFG, N)["decoder"]        # the layers still differ from each other
     assert not np.array_equal(first[0]["self_attn"]["q"]["w"], first[1]["self_attn"]["q"]["w"])
+
+
+@pytest.fixture
+def dropout_bits():
+    """Sets nn.DROPOUT_BITS for one test and restores the value it found."""
+    from ditjax import nn
+    before = nn.DROPOUT_BITS
+    yield lambda mode: setattr(nn, "DROPOUT_BITS", mode)
+    nn.DROPOUT_BITS = before
+
+
+@pytest.mark.parametrize("mode", ["threefry", "hash"])
+def test_dropout_masks_keep_their_rate_and_are_independent(mode, dropout_bits):
+    """Either source of keep masks: P(keep) = 1 - rate, no correlation between neighbouring elements or
+    between two keys, kept values scaled by 1 / (1 - rate), the same mask for the same key and under vmap."""
+    from ditjax import nn
+    dropout_bits(mode)
+    p, n = 0.9, 512
+    x = jnp.ones((n, n))
+    drop = jax.jit(lambda k, x: nn.dropout(x, 1 - p, key=k, train=True))
+    out = np.asarray(drop(jax.random.PRNGKey(0), x))
+    m = out > 0
+    sigma = np.sqrt(p * (1 - p) / m.size)
+    assert abs(m.mean() - p) < 5 * sigma
+    assert np.allclose(out[m], 1 / p)
+    for pair in ((m[:, 1:], m[:, :-1]), (m[1:], m[:-1])):       # along a row and along a column
+        assert abs((pair[0] & pair[1]).mean() - p * p) < 5 * np.sqrt(p * p * (1 - p * p) / pair[0].size)
+    other = np.asarray(drop(jax.random.PRNGKey(1), x)) > 0
+    assert abs((m & other).mean() - p * p) < 5 * np.sqrt(p * p * (1 - p * p) / m.size)
+    assert np.array_equal(m, np.asarray(drop(jax.random.PRNGKey(0), x)) > 0)
+    keys = jax.random.split(jax.random.PRNGKey(3), 2)
+    batched = np.asarray(jax.vmap(drop)(keys, jnp.ones((2, 16, 16))))
+    for i in range(2):
+        assert np.array_equal(batched[i], np.asarray(drop(keys[i], jnp.ones((16, 16)))))
+
+
+def test_hash_bits_are_balanced_and_depend_on_both_key_words():
+    from ditjax import nn
+    bits = np.asarray(nn.hash_bits(jax.random.PRNGKey(5), (1 << 16,)))
+    ones = np.unpackbits(bits.view(np.uint8)).reshape(-1, 32).mean(0)  # each of the 32 bit positions
+    assert np.all(np.abs(ones - 0.5) < 5 * np.sqrt(0.25 / bits.size))
+    assert len(np.unique(bits)) > 0.99 * bits.size
+    k = np.asarray(jax.random.PRNGKey(5))
+    for flipped in (k ^ np.array([1, 0], np.uint32), k ^ np.array([0, 1], np.uint32)):
+        other = np.asarray(nn.hash_bits(jnp.asarray(flipped), (1 << 16,)))
+        # one flipped key bit changes about half of the output bits
+        assert abs(np.unpackbits((bits ^ other).view(np.uint8)).mean() - 0.5) < 0.01
+    assert np.array_equal(np.asarray(nn.hash_bits(jax.random.key(5), (8,))),
+                          np.asarray(nn.hash_bits(jax.random.PRNGKey(5), (8,))))  # typed and raw keys alike
+
+
+def test_an_unknown_dropout_source_is_refused(dropout_bits):
+    from ditjax import nn
+    dropout_bits("philox")
+    with pytest.raises(ValueError, match="DROPOUT_BITS must be 'threefry' or 'hash'"):
+        nn.dropout(jnp.ones(3), 0.5, key=jax.random.PRNGKey(0), train=True)
