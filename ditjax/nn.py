@@ -16,6 +16,7 @@ from typing import Callable
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 Params = dict
 
@@ -270,7 +271,8 @@ def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5, relu: 
 # rounds, about 120 integer operations per element) or "hash" (`hash_bits`: two rounds of a 32-bit integer
 # finaliser over the element's index, keyed by the key's two words: about 18 operations per element). Both are
 # a pure function of (key, shape), so vmap over keys and recomputation give the same masks; the masks differ
-# between the two. A process-wide switch, so benchmarks can compare both.
+# between the two. "hash" recomputes the mask in the backward pass instead of saving it (a custom VJP: reverse
+# mode only, so no jvp through dropout in train mode). A process-wide switch, so benchmarks can compare both.
 DROPOUT_BITS = "threefry"
 
 
@@ -306,13 +308,36 @@ def dropout(x, rate: float, *, key=None, train: bool = False):
     if key is None:
         raise ValueError("dropout: train=True with rate > 0 needs a PRNG key")
     if DROPOUT_BITS == "hash":
-        # keep where bits < (1 - rate) * 2^32: P(keep) = 1 - rate to within 2^-32
-        keep = hash_bits(key, x.shape) < jnp.uint32(min(round((1.0 - rate) * 2 ** 32), 2 ** 32 - 1))
-    elif DROPOUT_BITS == "threefry":
-        keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
-    else:
+        return _hash_dropout(x, key, float(rate))
+    if DROPOUT_BITS != "threefry":
         raise ValueError(f"nn.DROPOUT_BITS must be 'threefry' or 'hash', got {DROPOUT_BITS!r}")
+    keep = jax.random.bernoulli(key, 1.0 - rate, x.shape)
     return jnp.where(keep, x / (1.0 - rate), 0).astype(x.dtype)
+
+
+def _hash_keep(key, shape, rate: float):
+    """keep where bits < (1 - rate) * 2^32: P(keep) = 1 - rate to within 2^-32."""
+    return hash_bits(key, shape) < jnp.uint32(min(round((1.0 - rate) * 2 ** 32), 2 ** 32 - 1))
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
+def _hash_dropout(x, key, rate):
+    return jnp.where(_hash_keep(key, x.shape, rate), x / (1.0 - rate), 0).astype(x.dtype)
+
+
+def _hash_dropout_fwd(x, key, rate):
+    # only the key is kept: the backward recomputes the mask (about 18 integer operations an element) instead
+    # of saving it, one byte an element written and read back
+    return _hash_dropout(x, key, rate), key
+
+
+def _hash_dropout_bwd(rate, key, g):
+    dx = jnp.where(_hash_keep(key, g.shape, rate), g / (1.0 - rate), 0).astype(g.dtype)
+    dkey = np.zeros(key.shape, jax.dtypes.float0) if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else None
+    return dx, dkey
+
+
+_hash_dropout.defvjp(_hash_dropout_fwd, _hash_dropout_bwd)
 
 
 # ----------------------------------------------------------------------------------------------- attention

@@ -216,6 +216,10 @@ def test_dropout_masks_keep_their_rate_and_are_independent(mode, dropout_bits):
     batched = np.asarray(jax.vmap(drop)(keys, jnp.ones((2, 16, 16))))
     for i in range(2):
         assert np.array_equal(batched[i], np.asarray(drop(keys[i], jnp.ones((16, 16)))))
+    # the gradient flows through the forward's mask exactly (the hash form recomputes it in the backward)
+    w = jax.random.normal(jax.random.PRNGKey(4), (n, n))
+    g = jax.jit(jax.grad(lambda x, k: jnp.sum(nn.dropout(x, 1 - p, key=k, train=True) * w)))(x, jax.random.PRNGKey(0))
+    np.testing.assert_allclose(np.asarray(g), np.where(m, np.asarray(w) / p, 0.0), rtol=1e-6)
 
 
 def test_hash_bits_are_balanced_and_depend_on_both_key_words():
