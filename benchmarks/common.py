@@ -397,6 +397,8 @@ def annotate_kernels(prof: dict, hlo_text: str) -> dict:
     """Adds a "source" entry to each of a kernel profile's top kernels that is an XLA fusion of `hlo_text`:
     its output shape, its three most frequent ops and the ditjax lines it was traced from."""
     info = hlo_fusion_sources(hlo_text)
+    # the GPU names a fusion's kernel after the instruction with "." as "_" (loop_add_fusion.6 -> _6)
+    info.update({k.replace(".", "_"): v for k, v in list(info.items())})
     for row in prof.get("top", []):
         f = info.get(row["kernel"])
         if f:

@@ -527,20 +527,24 @@ def _rollout_program(spec):
         def play(s, a_TBA):
             return jax.lax.scan(lambda s, a: (jax.vmap(lambda st, x: env.step(st, x, render=False))(s, a), None),
                                 s, a_TBA)[0]
-        # The expert's episodes and the states at `start` once, for the case's largest world count; smaller
-        # counts take its first worlds (one expert program and one replay to `start` compiled, not one per count)
-        big = max(n, spec.get("expert_worlds", n))
-        memo = (task, start, steps, big)
+        # The expert's episodes and the states at `start` once, for `expert_worlds` distinct episodes (64 by
+        # default); world i of any count replays episode i mod that. A world's physics costs the same whether
+        # or not another world holds the same state, and the expert at 4,096 worlds did not finish its setup in
+        # 240-280 s (thirtieth and thirty-first sessions). The solver loop runs until its slowest world
+        # converges, so the distinct episodes set that slowest world.
+        distinct = spec.get("expert_worlds", 64)
+        memo = (task, start, steps, distinct)
         if memo not in _EXPERT_STARTS:
-            big_keys = jax.random.split(jax.random.PRNGKey(0), big)
-            traj, _ = experts.run_episodes(env, big_keys)
+            ep_keys = jax.random.split(jax.random.PRNGKey(0), distinct)
+            traj, _ = experts.run_episodes(env, ep_keys)
             acts = jnp.asarray(traj["actions"]).transpose(1, 0, 2)  # [T, B, A]
-            k_reset = jax.vmap(lambda k: jax.random.split(k)[0])(big_keys)  # the expert's resets (_rollout_fn)
-            s_big = jax.jit(lambda k, a: play(jax.vmap(env.reset)(k), a))(k_reset, acts[:start])
-            _EXPERT_STARTS[memo] = (s_big, acts[start:start + steps])
-        s_big, window_big = _EXPERT_STARTS[memo]
-        s_start = jax.tree_util.tree_map(lambda x: x[:n], s_big)
-        window = window_big[:, :n]
+            k_reset = jax.vmap(lambda k: jax.random.split(k)[0])(ep_keys)  # the expert's resets (_rollout_fn)
+            s_ep = jax.jit(lambda k, a: play(jax.vmap(env.reset)(k), a))(k_reset, acts[:start])
+            _EXPERT_STARTS[memo] = (s_ep, acts[start:start + steps])
+        s_ep, window_ep = _EXPERT_STARTS[memo]
+        idx = np.arange(n) % distinct
+        s_start = jax.tree_util.tree_map(lambda x: x[idx], s_ep)
+        window = window_ep[:, idx]
         return jax.jit(lambda s, a: play(s, a).success).lower(s_start, window).compile(), (s_start, window)
     env = envs.make(task, cameras=ROLLOUT_CAMS, image_size=(size, size))
     if mode == "render":
@@ -863,7 +867,7 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
         # physics under the expert's actions in mid-episode (grasps, contacts), beside the held pose's rows
         extras.append(C("roll_physics_expert", me, dict(kind="rollout", modes=[
             mode("physics, expert actions from step 200", n, mode="physics_expert", start=200,
-                 expert_worlds=max(sc["physics_worlds"])) for n in sc["physics_worlds"]]), mem=0.05))
+                 expert_worlds=min(64, max(sc["physics_worlds"]))) for n in sc["physics_worlds"]]), mem=0.05))
         second.append(C("roll_physics_render", me, dict(kind="rollout", modes=[
             mode("physics+render (3 cams)", n, mode="render") for n in sc["worlds"]]), mem=0.1))
         big = max(sc["physics_worlds"])  # beyond the policy's world counts: 4096 worlds

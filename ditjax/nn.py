@@ -267,13 +267,15 @@ def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5, relu: 
 
 # ----------------------------------------------------------------------------------------------- dropout
 
-# Where dropout's keep masks come from: "threefry" (jax.random.bernoulli on the key: JAX's Threefry-2x32, 20
-# rounds, about 120 integer operations per element) or "hash" (`hash_bits`: two rounds of a 32-bit integer
-# finaliser over the element's index, keyed by the key's two words: about 18 operations per element). Both are
-# a pure function of (key, shape), so vmap over keys and recomputation give the same masks; the masks differ
-# between the two. "hash" recomputes the mask in the backward pass instead of saving it (a custom VJP: reverse
-# mode only, so no jvp through dropout in train mode). A process-wide switch, so benchmarks can compare both.
-DROPOUT_BITS = "threefry"
+# Where dropout's keep masks come from: "hash" (the default: `hash_bits`, two rounds of a 32-bit integer
+# finaliser over the element's index, keyed by the key's two words, about 18 operations per element) or
+# "threefry" (jax.random.bernoulli on the key: JAX's Threefry-2x32, 20 rounds, about 100 integer operations per
+# element; ditjax's default before 2026-12-25). Both are a pure function of (key, shape), so vmap over keys and
+# recomputation give the same masks; the masks differ between the two. "hash" recomputes the mask in the
+# backward pass instead of saving it (a custom VJP: reverse mode only, so no jvp through dropout in train mode).
+# `dit_release` bf16 at batch 150 (H200, 2026-12-25, one call): 45.76 against 47.84 ms a step back to back,
+# peak memory 11.20 against 11.63 GiB. A process-wide switch, so benchmarks can compare both.
+DROPOUT_BITS = "hash"
 
 
 def _fmix32(h):
@@ -289,10 +291,13 @@ def hash_bits(key, shape) -> jax.Array:
     """uint32 bits of `shape` as a counter-based hash: element n gets fmix32(fmix32(n * phi + k0) ^ k1), with
     (k0, k1) the key's two words (a raw uint32[2] key or a typed threefry key) and phi = 0x9E3779B9. An
     elementwise function of the index, so XLA computes it inside the consumer's fusion."""
-    data = jax.random.key_data(key) if jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else key
-    data = data.reshape(-1).astype(jnp.uint32)
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if (key.shape != () if typed else (key.shape != (2,) or key.dtype != jnp.uint32)):
+        raise ValueError(f"hash_bits: one key is needed (a raw uint32[2] key or a scalar typed key), got "
+                         f"{key.dtype}{list(key.shape)}; vmap over a batch of keys")
+    data = (jax.random.key_data(key) if typed else key).reshape(-1).astype(jnp.uint32)
     if data.shape[0] < 2:
-        raise ValueError(f"hash_bits: a key of at least two uint32 words is needed, got shape {key.shape}")
+        raise ValueError(f"hash_bits: a key of at least two uint32 words is needed, got {data.shape[0]}")
     n = math.prod(shape)
     if n >= 2 ** 32:
         raise ValueError(f"hash_bits: {n} elements do not fit a 32-bit counter")

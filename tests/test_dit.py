@@ -235,6 +235,8 @@ def test_hash_bits_are_balanced_and_depend_on_both_key_words():
         assert abs(np.unpackbits((bits ^ other).view(np.uint8)).mean() - 0.5) < 0.01
     assert np.array_equal(np.asarray(nn.hash_bits(jax.random.key(5), (8,))),
                           np.asarray(nn.hash_bits(jax.random.PRNGKey(5), (8,))))  # typed and raw keys alike
+    with pytest.raises(ValueError, match="one key is needed"):
+        nn.hash_bits(jax.random.split(jax.random.PRNGKey(5), 3), (8,))        # a batch of keys, not vmapped
 
 
 def test_an_unknown_dropout_source_is_refused(dropout_bits):

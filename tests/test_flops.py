@@ -185,8 +185,11 @@ def test_hlo_fusion_sources_name_the_lines_a_fusion_was_traced_from():
     assert {f["backward"] for f in info.values()} == {True, False}  # the forward's statistics and the backward
     name, f = next(iter(info.items()))
     assert all(op not in f["ops"] for op in ("parameter", "constant")) and sum(f["ops"].values()) > 0
-    prof = annotate_kernels({"top": [{"kernel": name, "ms": 1.0}, {"kernel": "sm90_xmma_fprop", "ms": 2.0}]}, text)
+    dotted = next(k for k in info if "." in k)  # the GPU's kernel for fusion "x_fusion.1" is "x_fusion_1"
+    prof = annotate_kernels({"top": [{"kernel": name, "ms": 1.0}, {"kernel": "sm90_xmma_fprop", "ms": 2.0},
+                                     {"kernel": dotted.replace(".", "_"), "ms": 0.5}]}, text)
     assert prof["top"][0]["source"].startswith(("fwd ", "bwd ")) and f["shape"] in prof["top"][0]["source"]
     assert "source" not in prof["top"][1]                                    # a library kernel has no fusion
+    assert info[dotted]["shape"] in prof["top"][2]["source"]
     table = profile_markdown("t", dict(summarize_kernels([], 1, 1e-3), top=prof["top"]))
     assert "traced from" in table and "nn.py:" in table
