@@ -278,8 +278,9 @@ def group_norm(params: Params, x_NHWC, *, groups: int, eps: float = 1e-5, relu: 
 DROPOUT_BITS = "hash"
 
 
-def _fmix32(h):
-    """MurmurHash3's 32-bit finaliser (full avalanche: each input bit flips each output bit with p ~ 1/2)."""
+def fmix32(h):
+    """MurmurHash3's 32-bit finaliser on uint32 arrays: a bijective avalanche mix (each input bit flips each
+    output bit with p ~ 1/2), exact in wrapping uint32 arithmetic. Used by `hash_bits` and ditjax.text.hashed."""
     h = h ^ (h >> 16)
     h = h * jnp.uint32(0x85EBCA6B)
     h = h ^ (h >> 13)
@@ -302,7 +303,7 @@ def hash_bits(key, shape) -> jax.Array:
     if n >= 2 ** 32:
         raise ValueError(f"hash_bits: {n} elements do not fit a 32-bit counter")
     index = jax.lax.iota(jnp.uint32, n).reshape(shape)
-    return _fmix32(_fmix32(index * jnp.uint32(0x9E3779B9) + data[0]) ^ data[1])
+    return fmix32(fmix32(index * jnp.uint32(0x9E3779B9) + data[0]) ^ data[1])
 
 
 def dropout(x, rate: float, *, key=None, train: bool = False):

@@ -17,6 +17,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ditjax.nn import fmix32
 from ditjax.text.wordpiece import basic_tokenize
 
 DEFAULT_DIM = 768  # same width as DistilBERT, so the two are interchangeable in a config
@@ -56,19 +57,10 @@ def tokenize(texts, *, pad_to_multiple_of: int = 8) -> tuple[np.ndarray, np.ndar
     return ids, weights
 
 
-def _fmix32(h):
-    # MurmurHash3's 32-bit finaliser: a bijective avalanche mix, exact in uint32 arithmetic.
-    h = h ^ (h >> 16)
-    h = h * jnp.uint32(0x85EBCA6B)
-    h = h ^ (h >> 13)
-    h = h * jnp.uint32(0xC2B2AE35)
-    return h ^ (h >> 16)
-
-
 def feature_signs(ids, dim: int):
     """The fixed +-1 vector of each feature id: float32[..., dim]."""
-    col = _fmix32(jnp.arange(dim, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9) + jnp.uint32(_SEED))
-    bits = _fmix32(jnp.asarray(ids, jnp.uint32)[..., None] ^ col)
+    col = fmix32(jnp.arange(dim, dtype=jnp.uint32) * jnp.uint32(0x9E3779B9) + jnp.uint32(_SEED))
+    bits = fmix32(jnp.asarray(ids, jnp.uint32)[..., None] ^ col)
     return jnp.where((bits >> 31) == 1, 1.0, -1.0).astype(jnp.float32)
 
 
