@@ -833,7 +833,10 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_dropout_hash", " (dropout masks from nn.hash_bits)", dropout_bits="hash"),
                   # what all dropout costs: none at all (the attention then takes the fused, dropout-free path)
                   train_bf16("train_bf16_no_dropout", " (no dropout: a bound, not the model)",
-                             cfg=dict(dropout=0.0, token_dropout=0.0, proprio_dropout=0.0))]
+                             cfg=dict(dropout=0.0, token_dropout=0.0, proprio_dropout=0.0)),
+                  # the same bound with XLA's attention: splits it between the masks and cuDNN's fused kernel
+                  train_bf16("train_bf16_no_dropout_xla_attention", " (no dropout, XLA's attention: a bound)",
+                             cfg=dict(dropout=0.0, token_dropout=0.0, proprio_dropout=0.0), attention="xla")]
         graphs = {"XLA_FLAGS": "--xla_gpu_enable_command_buffer=FUSION,CUBLAS,CUBLASLT,CUDNN,CUSTOM_CALL,"
                                "CONDITIONAL,WHILE --xla_gpu_graph_min_graph_size=1"}
         first += [lat_b1["lat_b1_default"], lat_b1["lat_b1_plain"], lat_b1["lat_b1_unroll"], lat_b1["lat_b1_vmapcams"],
