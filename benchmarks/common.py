@@ -386,7 +386,7 @@ def hlo_fusion_sources(text: str, package: str = "ditjax") -> dict[str, dict]:
             if inner:
                 key = f"{Path(inner[0]).name}:{inner[2]} {inner[1]}"
                 where[key] = where.get(key, 0) + 1
-        out[name] = {"shape": shape.split("{")[0] if not shape.startswith("(") else shape,
+        out[name] = {"shape": re.sub(r"\{[^}]*\}", "", shape),  # layouts left out, tuple shapes too
                      "ops": dict(sorted(ops.items(), key=lambda kv: -kv[1])),
                      "source": [k for k, _ in sorted(where.items(), key=lambda kv: -kv[1])],
                      "backward": "transpose(" in op_name}

@@ -338,7 +338,7 @@ def _hash_dropout_fwd(x, key, rate):
 
 
 def _hash_dropout_bwd(rate, key, g):
-    dx = jnp.where(_hash_keep(key, g.shape, rate), g / (1.0 - rate), 0).astype(g.dtype)
+    dx = _hash_dropout(g, key, rate)  # dropout is linear in x: its transpose is the same masked scaling
     dkey = np.zeros(key.shape, jax.dtypes.float0) if not jnp.issubdtype(key.dtype, jax.dtypes.prng_key) else None
     return dx, dkey
 

@@ -184,21 +184,12 @@ def test_layers_initialised_in_one_vmapped_trace_equal_one_by_one():
     assert not np.array_equal(first[0]["self_attn"]["q"]["w"], first[1]["self_attn"]["q"]["w"])
 
 
-@pytest.fixture
-def dropout_bits():
-    """Sets nn.DROPOUT_BITS for one test and restores the value it found."""
-    from ditjax import nn
-    before = nn.DROPOUT_BITS
-    yield lambda mode: setattr(nn, "DROPOUT_BITS", mode)
-    nn.DROPOUT_BITS = before
-
-
 @pytest.mark.parametrize("mode", ["threefry", "hash"])
-def test_dropout_masks_keep_their_rate_and_are_independent(mode, dropout_bits):
+def test_dropout_masks_keep_their_rate_and_are_independent(mode, monkeypatch):
     """Either source of keep masks: P(keep) = 1 - rate, no correlation between neighbouring elements or
     between two keys, kept values scaled by 1 / (1 - rate), the same mask for the same key and under vmap."""
     from ditjax import nn
-    dropout_bits(mode)
+    monkeypatch.setattr(nn, "DROPOUT_BITS", mode)
     p, n = 0.9, 512
     x = jnp.ones((n, n))
     drop = jax.jit(lambda k, x: nn.dropout(x, 1 - p, key=k, train=True))
@@ -239,8 +230,8 @@ def test_hash_bits_are_balanced_and_depend_on_both_key_words():
         nn.hash_bits(jax.random.split(jax.random.PRNGKey(5), 3), (8,))        # a batch of keys, not vmapped
 
 
-def test_an_unknown_dropout_source_is_refused(dropout_bits):
+def test_an_unknown_dropout_source_is_refused(monkeypatch):
     from ditjax import nn
-    dropout_bits("philox")
+    monkeypatch.setattr(nn, "DROPOUT_BITS", "philox")
     with pytest.raises(ValueError, match="DROPOUT_BITS must be 'threefry' or 'hash'"):
         nn.dropout(jnp.ones(3), 0.5, key=jax.random.PRNGKey(0), train=True)
