@@ -106,6 +106,8 @@ def _apply_variant(spec):
         vision.POOL_BACKWARD = "interior_pad"
     if spec.get("dropout_bits"):  # "threefry" (JAX's bernoulli) or "hash" (nn.hash_bits)
         nn.DROPOUT_BITS = spec["dropout_bits"]
+    if spec.get("train_attention"):  # "xla" or "pallas" (ditjax.flash_attention's kernels)
+        nn.TRAIN_ATTENTION = spec["train_attention"]
 
 
 PALLAS_FFN_TILES = {"pallas_fc1": dict(bm=128, bn=256, bk=64, warps=8, stages=3, form="exp"),
@@ -831,6 +833,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_per_leaf_opt", " (per-leaf AdamW moments)", flat_opt=False),
                   train_bf16("train_bf16_dropout_threefry", " (dropout masks from Threefry)", dropout_bits="threefry"),
                   train_bf16("train_bf16_dropout_hash", " (dropout masks from nn.hash_bits)", dropout_bits="hash"),
+                  train_bf16("train_bf16_pallas_attention", " (attention with dropout as Pallas kernels)",
+                             train_attention="pallas"),
                   # what all dropout costs: none at all (the attention then takes the fused, dropout-free path)
                   train_bf16("train_bf16_no_dropout", " (no dropout: a bound, not the model)",
                              cfg=dict(dropout=0.0, token_dropout=0.0, proprio_dropout=0.0)),

@@ -367,6 +367,11 @@ CUDNN_MIN_ROWS = 6400
 # With cuDNN, q/k/v come from three projections: slicing them out of one fused GEMM's output copies all three
 # (12.6 of 196 ms in that query). False restores the fused projection, for the A/B.
 CUDNN_SEPARATE_QKV = True
+# Training attention with dropout: "xla" (einsum -> f32 softmax -> hash mask -> einsum, differentiated by XLA)
+# or "pallas" (`ditjax.flash_attention`: Triton kernels that keep the scores on chip and recompute the
+# probabilities and the mask in the backward pass; the same masks). "pallas" applies with DROPOUT_BITS = "hash",
+# no mask, [B, T, D] inputs and a head width the kernels take; anything else stays on "xla".
+TRAIN_ATTENTION = "xla"
 
 
 @functools.lru_cache(maxsize=None)
@@ -395,6 +400,17 @@ def attention_implementation(q_shape, dtype, *, mask=None, cudnn_ok: bool | None
     return "cudnn" if (cudnn_attention_available() if cudnn_ok is None else cudnn_ok) else None
 
 
+def _pallas_train_attention(q_in, mask, d: int, heads: int) -> bool:
+    """Whether `attention` takes `flash_attention`'s kernels (TRAIN_ATTENTION's conditions)."""
+    if TRAIN_ATTENTION == "xla":
+        return False
+    if TRAIN_ATTENTION != "pallas":
+        raise ValueError(f"nn.TRAIN_ATTENTION must be 'xla' or 'pallas', got {TRAIN_ATTENTION!r}")
+    from ditjax import flash_attention
+    return DROPOUT_BITS == "hash" and mask is None and q_in.ndim == 3 \
+        and flash_attention.unsupported_reason(d, heads) is None
+
+
 def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=None,
               dropout_rate: float = 0.0, key=None, train: bool = False):
     """Scaled dot-product multi-head attention.
@@ -414,6 +430,7 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
         return x.reshape(*x.shape[:-1], heads, dh)
 
     use_dropout = train and dropout_rate > 0.0
+    pallas = use_dropout and _pallas_train_attention(q_in, mask, d, heads)
     fused_call = not use_dropout and q_in.ndim == 3
     impl = attention_implementation((*q_in.shape[:-1], heads, dh), q_in.dtype, mask=mask) if fused_call else None
     fuse = not (impl == "cudnn" and CUDNN_SEPARATE_QKV)
@@ -423,6 +440,12 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
         (q, k), v = dense_fused([params["q"], params["k"]], q_in), dense(params["v"], v_in)
     else:
         q, k, v = dense(params["q"], q_in), dense(params["k"], k_in), dense(params["v"], v_in)
+    if pallas:  # scores, softmax and mask on chip (flash_attention): the same masks as the path below
+        from ditjax import flash_attention
+        if key is None:
+            raise ValueError("attention: train=True with dropout_rate > 0 needs a PRNG key")
+        out = flash_attention.dropout_attention(q, k, v, heads=heads, rate=dropout_rate, key=key)
+        return dense(params["out"], out)
     q, k, v = split(q), split(k), split(v)
     if fused_call:
         out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=impl)

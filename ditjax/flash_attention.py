@@ -1,0 +1,277 @@
+"""Training-time attention with dropout on the probabilities as Pallas (Triton) kernels, forward and backward.
+
+With dropout, `nn.attention` runs as einsum -> f32 logits [B, H, T, S] -> softmax -> mask -> einsum, and the
+backward reads and writes those [B, H, T, S] arrays again (cuDNN's fused kernel only takes the dropout-free
+path: JAX passes its dropout seed as a compile-time constant). These kernels keep each head's scores in
+registers: the forward writes the output and one log-sum-exp a query row; the backward recomputes the
+probabilities from them (the FlashAttention recipe) and the dropout mask from `nn.hash_bits`' formula for the
+element's index in [B, H, T, S], so the masks are exactly those of the XLA path under `nn.DROPOUT_BITS = "hash"`.
+
+Kernels (grids over batch x heads x row blocks; tokens padded to a power of two, Triton's tile rule):
+1. `_fwd_kernel`: a block of query rows against all keys; output rows and their log-sum-exp.
+2. `_dkv_kernel`: a block of keys against all query rows, looping over row blocks: dK and dV.
+3. `_dq_kernel`: a block of query rows, looping over key blocks: dQ.
+
+q/k/v are [B, T, D] with head h in columns h*dh:(h+1)*dh, as the projections write them, so no transposes.
+Matmuls take the compute dtype with f32 accumulation; scores, softmax and the backward's dS in f32. Lowered for
+anything but CUDA, the kernels run in Pallas' interpreter (slow; tests). Not for use under vmap: a program's
+mask index comes from its grid position.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax import lax
+
+from ditjax import nn
+from ditjax.fused_decoder import padded_tokens, pl_ds, pl_program_id
+
+PHI = 0x9E3779B9        # nn.hash_bits' index multiplier
+SCORE_TILE = 8192       # most f32 scores one forward program holds ([rows, padded keys]), with 4 warps
+BLOCK = 64              # rows and keys per backward program and loop step
+_NEG = -1e30            # score of a padded key (finite: exp underflows to exactly 0)
+
+
+def unsupported_reason(d: int, heads: int) -> str | None:
+    """Why these kernels cannot run attention of this width and head count (None: they can)."""
+    if d % heads:
+        return f"width {d} is not divisible by {heads} heads"
+    dh = d // heads
+    if dh < 16 or dh & (dh - 1):
+        return f"head width {dh} is not a power of two >= 16"
+    try:
+        from jax.experimental import pallas  # noqa: F401
+        from jax.experimental.pallas import triton  # noqa: F401
+    except ImportError as e:  # pragma: no cover - jax without Pallas
+        return f"jax.experimental.pallas is unavailable ({e})"
+    return None
+
+
+def keep_threshold(rate: float) -> int:
+    """keep an element where its hash bits are below this: P(keep) = 1 - rate (as `nn._hash_keep`)."""
+    return min(round((1.0 - rate) * 2 ** 32), 2 ** 32 - 1)
+
+
+# ----------------------------------------------------------------------------------------------- kernels
+# Refs arrive with the batch axis squeezed away: q [rows, dh], k/v [keys, dh], lse/delta [rows], key [2].
+
+def _keep(key_ref, rows, cols, *, b, h, heads, t, s, threshold):
+    """The dropout keep mask of score block (rows x cols) of head h of batch row b: nn.hash_bits' formula for
+    the element's flat index in [B, H, T, S] (T, S the unpadded token counts)."""
+    k0, k1 = key_ref[0], key_ref[1]
+    base = ((b * heads + h) * t).astype(jnp.uint32)
+    index = (base + rows.astype(jnp.uint32)[:, None]) * jnp.uint32(s) + cols.astype(jnp.uint32)[None, :]
+    bits = nn.fmix32(nn.fmix32(index * jnp.uint32(PHI) + k0) ^ k1)
+    return bits < jnp.uint32(threshold)
+
+
+def _scores(q, k, scale):
+    return lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) * scale
+
+
+def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, t, s, rate, threshold):
+    b, h, r = pl_program_id(0), pl_program_id(1), pl_program_id(2)
+    rows_n, dh = q_ref.shape
+    keys_n = k_ref.shape[0]
+    sc = _scores(q_ref[...], k_ref[...], 1.0 / math.sqrt(dh))
+    rows = r * rows_n + lax.broadcasted_iota(jnp.int32, (rows_n,), 0)
+    cols = lax.broadcasted_iota(jnp.int32, (keys_n,), 0)
+    sc = jnp.where((cols < s)[None, :], sc, _NEG)
+    m = sc.max(axis=1)
+    p = jnp.exp(sc - m[:, None])
+    total = p.sum(axis=1)
+    lse_ref[...] = m + jnp.log(total)
+    p = (p / total[:, None]).astype(v_ref.dtype)  # rounded to the compute dtype as the XLA path's probabilities
+    if rate > 0.0:
+        keep = _keep(key_ref, rows, cols, b=b, h=h, heads=heads, t=t, s=s, threshold=threshold)
+        p = jnp.where(keep, p.astype(jnp.float32) / (1.0 - rate), 0.0).astype(v_ref.dtype)
+    o_ref[...] = jnp.dot(p, v_ref[...], preferred_element_type=jnp.float32).astype(o_ref.dtype)
+
+
+def _probs(key_ref, q, k, lse, rows, cols, *, b, h, heads, t, s, rate, threshold, scale):
+    """Recomputed probabilities p [rows, cols] (zero for padded rows and keys) and the keep mask (None: no
+    dropout)."""
+    p = jnp.exp(_scores(q, k, scale) - lse[:, None])
+    p = jnp.where((rows < t)[:, None] & (cols < s)[None, :], p, 0.0)
+    keep = _keep(key_ref, rows, cols, b=b, h=h, heads=heads, t=t, s=s, threshold=threshold) if rate > 0 else None
+    return p, keep
+
+
+def _dropped(x, keep, rate):
+    return x if keep is None else jnp.where(keep, x / (1.0 - rate), 0.0)
+
+
+def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *, heads, t, s, rate,
+                threshold, block):
+    b, h, j = pl_program_id(0), pl_program_id(1), pl_program_id(2)
+    keys_n, dh = k_ref.shape
+    rows_total = q_ref.shape[0]
+    scale = 1.0 / math.sqrt(dh)
+    k, v = k_ref[...], v_ref[...]
+    cols = j * keys_n + lax.broadcasted_iota(jnp.int32, (keys_n,), 0)
+
+    def body(i, acc):
+        dk, dv = acc
+        sl = pl_ds(i * block, block)
+        q, do = q_ref[sl, :], do_ref[sl, :]
+        rows = i * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
+        p, keep = _probs(key_ref, q, k, lse_ref[sl], rows, cols, b=b, h=h, heads=heads, t=t, s=s, rate=rate,
+                         threshold=threshold, scale=scale)
+        pd = _dropped(p, keep, rate).astype(do.dtype)
+        dv = dv + lax.dot_general(pd, do, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+        dp = _dropped(_scores(do, v, 1.0), keep, rate)
+        ds = (p * (dp - delta_ref[sl][:, None])).astype(q.dtype)
+        dk = dk + lax.dot_general(ds, q, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
+        return dk, dv
+    zero = jnp.zeros((keys_n, dh), jnp.float32)
+    dk, dv = lax.fori_loop(0, rows_total // block, body, (zero, zero))
+    dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
+    dv_ref[...] = dv.astype(dv_ref.dtype)
+
+
+def _dq_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dq_ref, *, heads, t, s, rate, threshold,
+               block):
+    b, h, r = pl_program_id(0), pl_program_id(1), pl_program_id(2)
+    rows_n, dh = q_ref.shape
+    keys_total = k_ref.shape[0]
+    scale = 1.0 / math.sqrt(dh)
+    q, do, lse, delta = q_ref[...], do_ref[...], lse_ref[...], delta_ref[...]
+    rows = r * rows_n + lax.broadcasted_iota(jnp.int32, (rows_n,), 0)
+
+    def body(j, dq):
+        sl = pl_ds(j * block, block)
+        k, v = k_ref[sl, :], v_ref[sl, :]
+        cols = j * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
+        p, keep = _probs(key_ref, q, k, lse, rows, cols, b=b, h=h, heads=heads, t=t, s=s, rate=rate,
+                         threshold=threshold, scale=scale)
+        dp = _dropped(_scores(do, v, 1.0), keep, rate)
+        ds = (p * (dp - delta[:, None])).astype(k.dtype)
+        return dq + jnp.dot(ds, k, preferred_element_type=jnp.float32)
+    dq = lax.fori_loop(0, keys_total // block, body, jnp.zeros((rows_n, dh), jnp.float32))
+    dq_ref[...] = (dq * scale).astype(dq_ref.dtype)
+
+
+# ----------------------------------------------------------------------------------------------- calls
+
+def _pallas(kernel, grid, in_specs, out_specs, out_shape, operands, interpret, num_warps=4):
+    from jax.experimental import pallas as pl
+    from jax.experimental.pallas import triton as plgpu
+    return pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs, out_specs=out_specs,
+                          compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=2),
+                          interpret=interpret)(*operands)
+
+
+def _specs():
+    from jax.experimental import pallas as pl
+
+    def heads_block(rows, dh, row_axis):  # [B, rows_total, D] -> program's (rows, dh) block of its head
+        return pl.BlockSpec((None, rows, dh), lambda b, h, i: (b, i if row_axis else 0, h))
+
+    def vector_block(rows, row_axis):     # [B, H, rows_total] -> program's (rows,) block
+        return pl.BlockSpec((None, None, rows), lambda b, h, i: (b, h, i if row_axis else 0))
+    whole_key = pl.BlockSpec((2,), lambda b, h, i: (0,))
+    return heads_block, vector_block, whole_key
+
+
+def _pad_rows(x, n):
+    return x if x.shape[1] == n else jnp.pad(x, ((0, 0), (0, n - x.shape[1]), (0, 0)))
+
+
+def _forward(q, k, v, key_data, heads, rate, interpret):
+    bsz, t, d = q.shape
+    s = k.shape[1]
+    dh = d // heads
+    tp, sp = padded_tokens(t), padded_tokens(s)
+    rows = min(tp, max(16, SCORE_TILE // sp))
+    qp, kp, vp = _pad_rows(q, tp), _pad_rows(k, sp), _pad_rows(v, sp)
+    heads_block, vector_block, whole_key = _specs()
+    kernel = functools.partial(_fwd_kernel, heads=heads, t=t, s=s, rate=rate, threshold=keep_threshold(rate))
+    o, lse = _pallas(kernel, (bsz, heads, tp // rows),
+                     [whole_key, heads_block(rows, dh, True), heads_block(sp, dh, False), heads_block(sp, dh, False)],
+                     (heads_block(rows, dh, True), vector_block(rows, True)),
+                     (jax.ShapeDtypeStruct((bsz, tp, d), q.dtype), jax.ShapeDtypeStruct((bsz, heads, tp), jnp.float32)),
+                     (key_data, qp, kp, vp), interpret)
+    return o, lse, (qp, kp, vp)
+
+
+def _backward(key_data, qp, kp, vp, op, lse, do, heads, rate, t, s, interpret):
+    bsz, tp, d = qp.shape
+    sp = kp.shape[1]
+    dh = d // heads
+    dop = _pad_rows(do, tp)
+    # delta_i = sum_j P_ij dP_ij = rowsum(dO * O) per head (also with dropout: O = (P * M) V, dP = (dO V^T) * M)
+    delta = (dop.astype(jnp.float32) * op.astype(jnp.float32)).reshape(bsz, tp, heads, dh).sum(-1)
+    delta = delta.transpose(0, 2, 1)
+    heads_block, vector_block, whole_key = _specs()
+    kw = dict(heads=heads, t=t, s=s, rate=rate, threshold=keep_threshold(rate))
+    bq, bk = min(BLOCK, tp), min(BLOCK, sp)
+    dk, dv = _pallas(functools.partial(_dkv_kernel, block=bq, **kw), (bsz, heads, sp // bk),
+                     [whole_key, heads_block(tp, dh, False), heads_block(bk, dh, True), heads_block(bk, dh, True),
+                      heads_block(tp, dh, False), vector_block(tp, False), vector_block(tp, False)],
+                     (heads_block(bk, dh, True), heads_block(bk, dh, True)),
+                     (jax.ShapeDtypeStruct(kp.shape, kp.dtype), jax.ShapeDtypeStruct(vp.shape, vp.dtype)),
+                     (key_data, qp, kp, vp, dop, lse, delta), interpret)
+    dq = _pallas(functools.partial(_dq_kernel, block=bk, **kw), (bsz, heads, tp // bq),
+                 [whole_key, heads_block(bq, dh, True), heads_block(sp, dh, False), heads_block(sp, dh, False),
+                  heads_block(bq, dh, True), vector_block(bq, True), vector_block(bq, True)],
+                 heads_block(bq, dh, True), jax.ShapeDtypeStruct(qp.shape, qp.dtype),
+                 (key_data, qp, kp, vp, dop, lse, delta), interpret)
+    return dq[:, :t], dk[:, :s], dv[:, :s]
+
+
+@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
+def _attention(q, k, v, key_data, heads, rate, interpret):
+    o, _, _ = _forward(q, k, v, key_data, heads, rate, interpret)
+    return o[:, :q.shape[1]]
+
+
+def _attention_fwd(q, k, v, key_data, heads, rate, interpret):
+    o, lse, (qp, kp, vp) = _forward(q, k, v, key_data, heads, rate, interpret)
+    return o[:, :q.shape[1]], (key_data, qp, kp, vp, o, lse, q.shape[1], k.shape[1])
+
+
+def _attention_bwd(heads, rate, interpret, res, do):
+    key_data, qp, kp, vp, op, lse, t, s = res
+    dq, dk, dv = _backward(key_data, qp, kp, vp, op, lse, do, heads, rate, t, s, interpret)
+    return dq, dk, dv, np.zeros(key_data.shape, jax.dtypes.float0)
+
+
+_attention.defvjp(_attention_fwd, _attention_bwd)
+
+
+def dropout_attention(q_BTD, k_BSD, v_BSD, *, heads: int, rate: float, key, interpret: bool | None = None):
+    """softmax(q k^T / sqrt(dh)) with inverted dropout at `rate` on the probabilities, times v, per head.
+
+    q_BTD [B, T, D], k_BSD / v_BSD [B, S, D] (the projections' output, head h in columns h*dh:(h+1)*dh), in the
+    compute dtype; key: one PRNG key (raw uint32[2] or typed). Returns [B, T, D]. The masks are those of
+    `nn.attention`'s XLA path with `nn.DROPOUT_BITS = "hash"`. interpret=None: Triton when lowered for CUDA,
+    Pallas' interpreter on any other platform.
+    """
+    if q_BTD.ndim != 3 or k_BSD.ndim != 3 or v_BSD.shape != k_BSD.shape or q_BTD.shape[0] != k_BSD.shape[0] \
+            or q_BTD.shape[2] != k_BSD.shape[2]:
+        raise ValueError(f"dropout_attention: expected q [B, T, D] and k, v [B, S, D], got q {q_BTD.shape}, "
+                         f"k {k_BSD.shape}, v {v_BSD.shape}")
+    why = unsupported_reason(q_BTD.shape[2], heads)
+    if why:
+        raise ValueError(f"dropout_attention: {why}")
+    if not 0.0 <= rate < 1.0:
+        raise ValueError(f"dropout_attention: rate must be in [0, 1), got {rate}")
+    b, t, _ = q_BTD.shape
+    if b * heads * t * k_BSD.shape[1] >= 2 ** 32:
+        raise ValueError(f"dropout_attention: {b * heads * t * k_BSD.shape[1]} scores do not fit a 32-bit counter")
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if (key.shape != () if typed else (key.shape != (2,) or key.dtype != jnp.uint32)):
+        raise ValueError(f"dropout_attention: one key is needed (a raw uint32[2] key or a scalar typed key), got "
+                         f"{key.dtype}{list(key.shape)}")
+    key_data = (jax.random.key_data(key) if typed else key).reshape(-1)[:2].astype(jnp.uint32)
+    if interpret is None:  # decided when lowering: Triton for CUDA, the interpreter anywhere else
+        return jax.lax.platform_dependent(
+            q_BTD, k_BSD, v_BSD, key_data,
+            cuda=lambda *a: _attention(*a, heads, float(rate), False),
+            default=lambda *a: _attention(*a, heads, float(rate), True))
+    return _attention(q_BTD, k_BSD, v_BSD, key_data, heads, float(rate), bool(interpret))
