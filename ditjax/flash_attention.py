@@ -34,6 +34,8 @@ from ditjax.fused_decoder import padded_tokens, pl_ds, pl_program_id
 PHI = 0x9E3779B9        # nn.hash_bits' index multiplier
 SCORE_TILE = 8192       # most f32 scores one forward program holds ([rows, padded keys]), with 4 warps
 BLOCK = 64              # rows and keys per backward program and loop step
+PAD_TOKENS = False      # True: pad q/k/v to the padded token count in XLA (plain loads; copies) instead of
+                        # masked loads from the unpadded arrays
 _NEG = -1e30            # score of a padded key (finite: exp underflows to exactly 0)
 
 
@@ -74,11 +76,38 @@ def _scores(q, k, scale):
     return lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) * scale
 
 
-def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, t, s, rate, threshold):
+def _load(ref, start, n, valid):
+    """Rows [start, start + n) of a [rows, dh] block. Where the block holds fewer rows than the padded count it
+    is an unpadded array's, so the load is masked (rows at or past `valid` read as 0); a padded block is read
+    plainly (its padding rows are zeros)."""
+    sl = pl_ds(start, n)
+    if ref.shape[0] % n == 0 and ref.shape[0] >= padded_tokens(valid):
+        return ref[sl, :]
+    from jax.experimental.pallas import triton as plgpu
+    rows = start + lax.broadcasted_iota(jnp.int32, (n, 1), 0)
+    return plgpu.load(ref.at[sl, :], mask=rows < valid, other=0)
+
+
+def _store(ref, start, value, valid):
+    """`_load`'s counterpart: rows at or past `valid` are not written to an unpadded block."""
+    n = value.shape[0]
+    sl = pl_ds(start, n)
+    value = value.astype(ref.dtype)
+    if ref.shape[0] % n == 0 and ref.shape[0] >= padded_tokens(valid):
+        ref[sl, :] = value
+        return
+    from jax.experimental.pallas import triton as plgpu
+    rows = start + lax.broadcasted_iota(jnp.int32, (n, 1), 0)
+    plgpu.store(ref.at[sl, :], value, mask=rows < valid)
+
+
+def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, t, s, rate, threshold, rows_n):
     b, h, r = pl_program_id(0), pl_program_id(1), pl_program_id(2)
-    rows_n, dh = q_ref.shape
-    keys_n = k_ref.shape[0]
-    sc = _scores(q_ref[...], k_ref[...], 1.0 / math.sqrt(dh))
+    dh = q_ref.shape[1]
+    keys_n = padded_tokens(s)
+    q = _load(q_ref, r * rows_n, rows_n, t)
+    k, v = _load(k_ref, 0, keys_n, s), _load(v_ref, 0, keys_n, s)
+    sc = _scores(q, k, 1.0 / math.sqrt(dh))
     rows = r * rows_n + lax.broadcasted_iota(jnp.int32, (rows_n,), 0)
     cols = lax.broadcasted_iota(jnp.int32, (keys_n,), 0)
     sc = jnp.where((cols < s)[None, :], sc, _NEG)
@@ -86,11 +115,11 @@ def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, t, s, ra
     p = jnp.exp(sc - m[:, None])
     total = p.sum(axis=1)
     lse_ref[...] = m + jnp.log(total)
-    p = (p / total[:, None]).astype(v_ref.dtype)  # rounded to the compute dtype as the XLA path's probabilities
+    p = (p / total[:, None]).astype(v.dtype)  # rounded to the compute dtype as the XLA path's probabilities
     if rate > 0.0:
         keep = _keep(key_ref, rows, cols, b=b, h=h, heads=heads, t=t, s=s, threshold=threshold)
-        p = jnp.where(keep, p.astype(jnp.float32) / (1.0 - rate), 0.0).astype(v_ref.dtype)
-    o_ref[...] = jnp.dot(p, v_ref[...], preferred_element_type=jnp.float32).astype(o_ref.dtype)
+        p = jnp.where(keep, p.astype(jnp.float32) / (1.0 - rate), 0.0).astype(v.dtype)
+    _store(o_ref, r * rows_n, jnp.dot(p, v, preferred_element_type=jnp.float32), t)
 
 
 def _probs(key_ref, q, k, lse, rows, cols, *, b, h, heads, t, s, rate, threshold, scale):
@@ -109,16 +138,15 @@ def _dropped(x, keep, rate):
 def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *, heads, t, s, rate,
                 threshold, block):
     b, h, j = pl_program_id(0), pl_program_id(1), pl_program_id(2)
-    keys_n, dh = k_ref.shape
-    rows_total = q_ref.shape[0]
+    dh = q_ref.shape[1]
     scale = 1.0 / math.sqrt(dh)
-    k, v = k_ref[...], v_ref[...]
-    cols = j * keys_n + lax.broadcasted_iota(jnp.int32, (keys_n,), 0)
+    k, v = _load(k_ref, j * block, block, s), _load(v_ref, j * block, block, s)
+    cols = j * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
 
     def body(i, acc):
         dk, dv = acc
+        q, do = _load(q_ref, i * block, block, t), _load(do_ref, i * block, block, t)
         sl = pl_ds(i * block, block)
-        q, do = q_ref[sl, :], do_ref[sl, :]
         rows = i * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
         p, keep = _probs(key_ref, q, k, lse_ref[sl], rows, cols, b=b, h=h, heads=heads, t=t, s=s, rate=rate,
                          threshold=threshold, scale=scale)
@@ -128,32 +156,31 @@ def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dk_ref
         ds = (p * (dp - delta_ref[sl][:, None])).astype(q.dtype)
         dk = dk + lax.dot_general(ds, q, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
         return dk, dv
-    zero = jnp.zeros((keys_n, dh), jnp.float32)
-    dk, dv = lax.fori_loop(0, rows_total // block, body, (zero, zero))
-    dk_ref[...] = (dk * scale).astype(dk_ref.dtype)
-    dv_ref[...] = dv.astype(dv_ref.dtype)
+    zero = jnp.zeros((block, dh), jnp.float32)
+    dk, dv = lax.fori_loop(0, padded_tokens(t) // block, body, (zero, zero))
+    _store(dk_ref, j * block, dk * scale, s)
+    _store(dv_ref, j * block, dv, s)
 
 
 def _dq_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dq_ref, *, heads, t, s, rate, threshold,
                block):
     b, h, r = pl_program_id(0), pl_program_id(1), pl_program_id(2)
-    rows_n, dh = q_ref.shape
-    keys_total = k_ref.shape[0]
+    dh = q_ref.shape[1]
     scale = 1.0 / math.sqrt(dh)
-    q, do, lse, delta = q_ref[...], do_ref[...], lse_ref[...], delta_ref[...]
-    rows = r * rows_n + lax.broadcasted_iota(jnp.int32, (rows_n,), 0)
+    q, do = _load(q_ref, r * block, block, t), _load(do_ref, r * block, block, t)
+    lse, delta = lse_ref[...], delta_ref[...]
+    rows = r * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
 
     def body(j, dq):
-        sl = pl_ds(j * block, block)
-        k, v = k_ref[sl, :], v_ref[sl, :]
+        k, v = _load(k_ref, j * block, block, s), _load(v_ref, j * block, block, s)
         cols = j * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
         p, keep = _probs(key_ref, q, k, lse, rows, cols, b=b, h=h, heads=heads, t=t, s=s, rate=rate,
                          threshold=threshold, scale=scale)
         dp = _dropped(_scores(do, v, 1.0), keep, rate)
         ds = (p * (dp - delta[:, None])).astype(k.dtype)
         return dq + jnp.dot(ds, k, preferred_element_type=jnp.float32)
-    dq = lax.fori_loop(0, keys_total // block, body, jnp.zeros((rows_n, dh), jnp.float32))
-    dq_ref[...] = (dq * scale).astype(dq_ref.dtype)
+    dq = lax.fori_loop(0, padded_tokens(s) // block, body, jnp.zeros((block, dh), jnp.float32))
+    _store(dq_ref, r * block, dq * scale, t)
 
 
 # ----------------------------------------------------------------------------------------------- calls
@@ -166,16 +193,17 @@ def _pallas(kernel, grid, in_specs, out_specs, out_shape, operands, interpret, n
                           interpret=interpret)(*operands)
 
 
-def _specs():
+def _specs(dh):
+    """BlockSpecs of grid (B, heads, blocks): a head's columns of a [B, rows, D] array (all its rows; programs
+    index their rows inside), a (rows,) block of a [B, H, padded rows] vector, and the whole key."""
     from jax.experimental import pallas as pl
 
-    def heads_block(rows, dh, row_axis):  # [B, rows_total, D] -> program's (rows, dh) block of its head
-        return pl.BlockSpec((None, rows, dh), lambda b, h, i: (b, i if row_axis else 0, h))
+    def head(x):
+        return pl.BlockSpec((None, x.shape[1], dh), lambda b, h, i: (b, 0, h))
 
-    def vector_block(rows, row_axis):     # [B, H, rows_total] -> program's (rows,) block
+    def vector_block(rows, row_axis):
         return pl.BlockSpec((None, None, rows), lambda b, h, i: (b, h, i if row_axis else 0))
-    whole_key = pl.BlockSpec((2,), lambda b, h, i: (0,))
-    return heads_block, vector_block, whole_key
+    return head, vector_block, pl.BlockSpec((2,), lambda b, h, i: (0,))
 
 
 def _pad_rows(x, n):
@@ -188,39 +216,37 @@ def _forward(q, k, v, key_data, heads, rate, interpret):
     dh = d // heads
     tp, sp = padded_tokens(t), padded_tokens(s)
     rows = min(tp, max(16, SCORE_TILE // sp))
-    qp, kp, vp = _pad_rows(q, tp), _pad_rows(k, sp), _pad_rows(v, sp)
-    heads_block, vector_block, whole_key = _specs()
-    kernel = functools.partial(_fwd_kernel, heads=heads, t=t, s=s, rate=rate, threshold=keep_threshold(rate))
-    o, lse = _pallas(kernel, (bsz, heads, tp // rows),
-                     [whole_key, heads_block(rows, dh, True), heads_block(sp, dh, False), heads_block(sp, dh, False)],
-                     (heads_block(rows, dh, True), vector_block(rows, True)),
-                     (jax.ShapeDtypeStruct((bsz, tp, d), q.dtype), jax.ShapeDtypeStruct((bsz, heads, tp), jnp.float32)),
-                     (key_data, qp, kp, vp), interpret)
-    return o, lse, (qp, kp, vp)
+    if PAD_TOKENS:
+        q, k, v = _pad_rows(q, tp), _pad_rows(k, sp), _pad_rows(v, sp)
+    head, vector_block, whole_key = _specs(dh)
+    kernel = functools.partial(_fwd_kernel, heads=heads, t=t, s=s, rate=rate, threshold=keep_threshold(rate),
+                               rows_n=rows)
+    o, lse = _pallas(kernel, (bsz, heads, tp // rows), [whole_key, head(q), head(k), head(v)],
+                     (head(q), vector_block(rows, True)),
+                     (jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((bsz, heads, tp), jnp.float32)),
+                     (key_data, q, k, v), interpret)
+    return o, lse, (q, k, v)
 
 
-def _backward(key_data, qp, kp, vp, op, lse, do, heads, rate, t, s, interpret):
-    bsz, tp, d = qp.shape
-    sp = kp.shape[1]
+def _backward(key_data, q, k, v, o, lse, do, heads, rate, t, s, interpret):
+    bsz, rows_q, d = q.shape
     dh = d // heads
-    dop = _pad_rows(do, tp)
+    tp, sp = padded_tokens(t), padded_tokens(s)
+    if do.shape[1] != rows_q:
+        do = _pad_rows(do, rows_q)
     # delta_i = sum_j P_ij dP_ij = rowsum(dO * O) per head (also with dropout: O = (P * M) V, dP = (dO V^T) * M)
-    delta = (dop.astype(jnp.float32) * op.astype(jnp.float32)).reshape(bsz, tp, heads, dh).sum(-1)
-    delta = delta.transpose(0, 2, 1)
-    heads_block, vector_block, whole_key = _specs()
-    kw = dict(heads=heads, t=t, s=s, rate=rate, threshold=keep_threshold(rate))
-    bq, bk = min(BLOCK, tp), min(BLOCK, sp)
-    dk, dv = _pallas(functools.partial(_dkv_kernel, block=bq, **kw), (bsz, heads, sp // bk),
-                     [whole_key, heads_block(tp, dh, False), heads_block(bk, dh, True), heads_block(bk, dh, True),
-                      heads_block(tp, dh, False), vector_block(tp, False), vector_block(tp, False)],
-                     (heads_block(bk, dh, True), heads_block(bk, dh, True)),
-                     (jax.ShapeDtypeStruct(kp.shape, kp.dtype), jax.ShapeDtypeStruct(vp.shape, vp.dtype)),
-                     (key_data, qp, kp, vp, dop, lse, delta), interpret)
-    dq = _pallas(functools.partial(_dq_kernel, block=bk, **kw), (bsz, heads, tp // bq),
-                 [whole_key, heads_block(bq, dh, True), heads_block(sp, dh, False), heads_block(sp, dh, False),
-                  heads_block(bq, dh, True), vector_block(bq, True), vector_block(bq, True)],
-                 heads_block(bq, dh, True), jax.ShapeDtypeStruct(qp.shape, qp.dtype),
-                 (key_data, qp, kp, vp, dop, lse, delta), interpret)
+    delta = (do.astype(jnp.float32) * o.astype(jnp.float32)).reshape(bsz, rows_q, heads, dh).sum(-1)
+    delta = jnp.pad(delta.transpose(0, 2, 1), ((0, 0), (0, 0), (0, tp - rows_q)))
+    head, vector_block, whole_key = _specs(dh)
+    kw = dict(heads=heads, t=t, s=s, rate=rate, threshold=keep_threshold(rate), block=min(BLOCK, tp, sp))
+    bq = bk = kw["block"]
+    ops = (key_data, q, k, v, do, lse, delta)
+    in_specs = [whole_key, head(q), head(k), head(v), head(do), vector_block(tp, False), vector_block(tp, False)]
+    dk, dv = _pallas(functools.partial(_dkv_kernel, **kw), (bsz, heads, sp // bk), in_specs, (head(k), head(v)),
+                     (jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)), ops, interpret)
+    in_specs[5:] = [vector_block(bq, True), vector_block(bq, True)]
+    dq = _pallas(functools.partial(_dq_kernel, **kw), (bsz, heads, tp // bq), in_specs, head(q),
+                 jax.ShapeDtypeStruct(q.shape, q.dtype), ops, interpret)
     return dq[:, :t], dk[:, :s], dv[:, :s]
 
 

@@ -39,8 +39,10 @@ def _value_and_grads(attn, q, k, v, w):
 
 @pytest.mark.parametrize("t, s, block, score_tile", [(10, 20, 64, 8192),    # one block, both axes padded
                                                      (37, 45, 16, 256)])    # several row and key blocks
-@pytest.mark.parametrize("rate", [0.0, 0.3])
-def test_kernels_match_the_xla_path_with_the_same_masks(t, s, block, score_tile, rate, monkeypatch):
+@pytest.mark.parametrize("rate, pad", [(0.0, False), (0.3, False), (0.3, True)])
+def test_kernels_match_the_xla_path_with_the_same_masks(t, s, block, score_tile, rate, pad, monkeypatch):
+    """Masked loads from the unpadded arrays, and plain loads from XLA-padded ones (PAD_TOKENS)."""
+    monkeypatch.setattr(flash_attention, "PAD_TOKENS", pad)
     monkeypatch.setattr(flash_attention, "BLOCK", block)
     monkeypatch.setattr(flash_attention, "SCORE_TILE", score_tile)
     q, k, v, w = _qkv(2, t, s)
