@@ -51,6 +51,15 @@ def pallas_attention(q, k, v, key, heads, rate, interpret=None):
     return flash_attention.dropout_attention(q, k, v, heads=heads, rate=rate, key=key, interpret=interpret)
 
 
+def padded_attention(q, k, v, key, heads, rate, interpret=None):
+    """The kernels on q/k/v padded by XLA to the padded token count (flash_attention.PAD_TOKENS)."""
+    old, flash_attention.PAD_TOKENS = flash_attention.PAD_TOKENS, True
+    try:
+        return pallas_attention(q, k, v, key, heads, rate, interpret)
+    finally:
+        flash_attention.PAD_TOKENS = old
+
+
 def inputs(batch, t, s, dtype, seed=0):
     ks = jax.random.split(jax.random.PRNGKey(seed), 5)
     q, k, v = (jax.random.normal(kk, (batch, n, D), jnp.float32).astype(dtype) for kk, n in zip(ks, (t, s, s)))
@@ -89,22 +98,31 @@ def check(name, t, s, batch, interpret):
 def timing(name, t, s, batch, iters, interpret, trace_root):
     args = inputs(batch, t, s, jnp.bfloat16)
     out = []
-    for label, attn in (("xla", xla_attention), ("pallas", lambda *a: pallas_attention(*a, interpret=interpret))):
-        fwd = jax.jit(lambda q, k, v, do, key, attn=attn: attn(q, k, v, key, HEADS, RATE))
-        both = vjp_fn(attn)
+    paths = (("xla", xla_attention), ("pallas", lambda *a: pallas_attention(*a, interpret=interpret)),
+             ("pallas_padded", lambda *a: padded_attention(*a, interpret=interpret)))
+    for label, attn in paths:
         row = dict(shape=name, path=label)
-        for what, fn in (("fwd", fwd), ("fwd_bwd", both)):
-            call = lambda fn=fn: fn(*args)  # noqa: E731
-            row[f"{what}_ms"] = 1e3 * float(np.median(time_calls(call, iters, sync=jax.block_until_ready)))
-            row[f"{what}_b2b_ms"] = 1e3 * time_back_to_back(call, iters, sync=jax.block_until_ready)
-        if jax.default_backend() == "gpu":
-            prof = kernel_profile(lambda: both(*args), 10, tempfile.mkdtemp(dir=trace_root), top=6)
-            row["busy_ms"] = prof["busy_ms"]
-            row["kernels"] = prof["kernels_per_call"]
-            row["top"] = [(k["kernel"][:60], round(k["ms"], 3)) for k in prof["top"]]
-        out.append(row)
-        print(row, flush=True)
+        try:
+            out.append(timing_row(row, attn, args, iters, trace_root))
+        except Exception as e:  # one path's failure (a lowering error) leaves the others' rows
+            out.append(dict(row, error=f"{type(e).__name__}: {str(e)[:300]}"))
+        print(out[-1], flush=True)
     return out
+
+
+def timing_row(row, attn, args, iters, trace_root):
+    fwd = jax.jit(lambda q, k, v, do, key: attn(q, k, v, key, HEADS, RATE))
+    both = vjp_fn(attn)
+    for what, fn in (("fwd", fwd), ("fwd_bwd", both)):
+        call = lambda fn=fn: fn(*args)  # noqa: E731
+        row[f"{what}_ms"] = 1e3 * float(np.median(time_calls(call, iters, sync=jax.block_until_ready)))
+        row[f"{what}_b2b_ms"] = 1e3 * time_back_to_back(call, iters, sync=jax.block_until_ready)
+    if jax.default_backend() == "gpu":
+        prof = kernel_profile(lambda: both(*args), 10, tempfile.mkdtemp(dir=trace_root), top=6)
+        row["busy_ms"] = prof["busy_ms"]
+        row["kernels"] = prof["kernels_per_call"]
+        row["top"] = [(k["kernel"][:60], round(k["ms"], 3)) for k in prof["top"]]
+    return row
 
 
 def main():
@@ -119,7 +137,10 @@ def main():
     interpret = True if args.interpret else None
     result = dict(device=device_name(), batch=args.batch, checks={}, timings=[])
     for name, (t, s) in SHAPES.items():
-        result["checks"][name] = check(name, t, s, args.batch, interpret)
+        try:
+            result["checks"][name] = check(name, t, s, args.batch, interpret)
+        except Exception as e:  # a lowering error: reported, and the timing still runs the XLA path
+            result["checks"][name] = {"error": [f"{type(e).__name__}: {str(e)[:300]}"] * 4}
         print(name, result["checks"][name], flush=True)
         result["timings"] += timing(name, t, s, args.batch, args.iters, interpret, str(out))
     (out / "flash_attention.json").write_text(json.dumps(result, indent=1))
@@ -134,7 +155,7 @@ def main():
           markdown_table(result["timings"], [("shape", "shape"), ("path", "path"), ("fwd_ms", "fwd ms"),
                                              ("fwd_b2b_ms", "fwd b2b ms"), ("fwd_bwd_ms", "fwd+bwd ms"),
                                              ("fwd_bwd_b2b_ms", "fwd+bwd b2b ms"), ("busy_ms", "GPU busy ms"),
-                                             ("kernels", "kernels")])]
+                                             ("kernels", "kernels"), ("error", "error")])]
     (out / "flash_attention.md").write_text("\n".join(md) + "\n")
     print("\n".join(md))
 

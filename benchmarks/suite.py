@@ -108,6 +108,9 @@ def _apply_variant(spec):
         nn.DROPOUT_BITS = spec["dropout_bits"]
     if spec.get("train_attention"):  # "xla" or "pallas" (ditjax.flash_attention's kernels)
         nn.TRAIN_ATTENTION = spec["train_attention"]
+    if spec.get("flash_pad"):  # the kernels on q/k/v padded by XLA (plain loads) instead of masked loads
+        from ditjax import flash_attention
+        flash_attention.PAD_TOKENS = True
 
 
 PALLAS_FFN_TILES = {"pallas_fc1": dict(bm=128, bn=256, bk=64, warps=8, stages=3, form="exp"),
@@ -835,6 +838,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                   train_bf16("train_bf16_dropout_hash", " (dropout masks from nn.hash_bits)", dropout_bits="hash"),
                   train_bf16("train_bf16_pallas_attention", " (attention with dropout as Pallas kernels)",
                              train_attention="pallas"),
+                  train_bf16("train_bf16_pallas_attention_padded", " (attention with dropout as Pallas kernels, "
+                             "tokens padded by XLA)", train_attention="pallas", flash_pad=True),
                   # what all dropout costs: none at all (the attention then takes the fused, dropout-free path)
                   train_bf16("train_bf16_no_dropout", " (no dropout: a bound, not the model)",
                              cfg=dict(dropout=0.0, token_dropout=0.0, proprio_dropout=0.0)),
