@@ -7,15 +7,15 @@ registers: the forward writes the output and one log-sum-exp a query row; the ba
 probabilities from them (the FlashAttention recipe) and the dropout mask from `nn.hash_bits`' formula for the
 element's index in [B, H, T, S], so the masks are exactly those of the XLA path under `nn.DROPOUT_BITS = "hash"`.
 
-Kernels (grids over batch x heads x row blocks; tokens padded to a power of two, Triton's tile rule):
+Kernels (grids over row or key blocks x heads x batch; tokens padded to a power of two, Triton's tile rule):
 1. `_fwd_kernel`: a block of query rows against all keys; output rows and their log-sum-exp.
 2. `_dkv_kernel`: a block of keys against all query rows, looping over row blocks: dK and dV.
 3. `_dq_kernel`: a block of query rows, looping over key blocks: dQ.
 
 q/k/v are [B, T, D] with head h in columns h*dh:(h+1)*dh, as the projections write them, so no transposes.
 Matmuls take the compute dtype with f32 accumulation; scores, softmax and the backward's dS in f32. Lowered for
-anything but CUDA, the kernels run in Pallas' interpreter (slow; tests). Not for use under vmap: a program's
-mask index comes from its grid position.
+anything but CUDA, the kernels run in Pallas' interpreter (slow; tests). Under vmap (stacked training seeds)
+Pallas adds a grid axis, and each instance draws its own key's masks, as the XLA path does.
 """
 
 from __future__ import annotations
@@ -102,7 +102,7 @@ def _store(ref, start, value, valid):
 
 
 def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, t, s, rate, threshold, rows_n):
-    b, h, r = pl_program_id(0), pl_program_id(1), pl_program_id(2)
+    r, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
     dh = q_ref.shape[1]
     keys_n = padded_tokens(s)
     q = _load(q_ref, r * rows_n, rows_n, t)
@@ -137,7 +137,7 @@ def _dropped(x, keep, rate):
 
 def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *, heads, t, s, rate,
                 threshold, block):
-    b, h, j = pl_program_id(0), pl_program_id(1), pl_program_id(2)
+    j, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
     dh = q_ref.shape[1]
     scale = 1.0 / math.sqrt(dh)
     k, v = _load(k_ref, j * block, block, s), _load(v_ref, j * block, block, s)
@@ -164,7 +164,7 @@ def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dk_ref
 
 def _dq_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dq_ref, *, heads, t, s, rate, threshold,
                block):
-    b, h, r = pl_program_id(0), pl_program_id(1), pl_program_id(2)
+    r, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
     dh = q_ref.shape[1]
     scale = 1.0 / math.sqrt(dh)
     q, do = _load(q_ref, r * block, block, t), _load(do_ref, r * block, block, t)
@@ -194,16 +194,17 @@ def _pallas(kernel, grid, in_specs, out_specs, out_shape, operands, interpret, n
 
 
 def _specs(dh):
-    """BlockSpecs of grid (B, heads, blocks): a head's columns of a [B, rows, D] array (all its rows; programs
+    """BlockSpecs of grid (blocks, heads, B) (the first axis varies fastest in launch order, so the programs that
+    share a head's keys and values run together and find them in L2): a head's columns of a [B, rows, D] array (all its rows; programs
     index their rows inside), a (rows,) block of a [B, H, padded rows] vector, and the whole key."""
     from jax.experimental import pallas as pl
 
     def head(x):
-        return pl.BlockSpec((None, x.shape[1], dh), lambda b, h, i: (b, 0, h))
+        return pl.BlockSpec((None, x.shape[1], dh), lambda i, h, b: (b, 0, h))
 
     def vector_block(rows, row_axis):
-        return pl.BlockSpec((None, None, rows), lambda b, h, i: (b, h, i if row_axis else 0))
-    return head, vector_block, pl.BlockSpec((2,), lambda b, h, i: (0,))
+        return pl.BlockSpec((None, None, rows), lambda i, h, b: (b, h, i if row_axis else 0))
+    return head, vector_block, pl.BlockSpec((2,), lambda i, h, b: (0,))
 
 
 def _pad_rows(x, n):
@@ -221,7 +222,7 @@ def _forward(q, k, v, key_data, heads, rate, interpret):
     head, vector_block, whole_key = _specs(dh)
     kernel = functools.partial(_fwd_kernel, heads=heads, t=t, s=s, rate=rate, threshold=keep_threshold(rate),
                                rows_n=rows)
-    o, lse = _pallas(kernel, (bsz, heads, tp // rows), [whole_key, head(q), head(k), head(v)],
+    o, lse = _pallas(kernel, (tp // rows, heads, bsz), [whole_key, head(q), head(k), head(v)],
                      (head(q), vector_block(rows, True)),
                      (jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((bsz, heads, tp), jnp.float32)),
                      (key_data, q, k, v), interpret)
@@ -242,10 +243,10 @@ def _backward(key_data, q, k, v, o, lse, do, heads, rate, t, s, interpret):
     bq = bk = kw["block"]
     ops = (key_data, q, k, v, do, lse, delta)
     in_specs = [whole_key, head(q), head(k), head(v), head(do), vector_block(tp, False), vector_block(tp, False)]
-    dk, dv = _pallas(functools.partial(_dkv_kernel, **kw), (bsz, heads, sp // bk), in_specs, (head(k), head(v)),
+    dk, dv = _pallas(functools.partial(_dkv_kernel, **kw), (sp // bk, heads, bsz), in_specs, (head(k), head(v)),
                      (jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)), ops, interpret)
     in_specs[5:] = [vector_block(bq, True), vector_block(bq, True)]
-    dq = _pallas(functools.partial(_dq_kernel, **kw), (bsz, heads, tp // bq), in_specs, head(q),
+    dq = _pallas(functools.partial(_dq_kernel, **kw), (tp // bq, heads, bsz), in_specs, head(q),
                  jax.ShapeDtypeStruct(q.shape, q.dtype), ops, interpret)
     return dq[:, :t], dk[:, :s], dv[:, :s]
 

@@ -146,3 +146,18 @@ def test_attention_keeps_the_xla_path_where_the_kernels_do_not_apply(monkeypatch
     monkeypatch.setattr(nn, "DROPOUT_BITS", "hash")
     assert "pallas_call" in str(jax.make_jaxpr(
         lambda x: nn.attention(params, x, heads=HEADS, dropout_rate=0.1, key=key, train=True))(x))
+
+
+def test_vmap_over_seeds_gives_each_seed_its_own_masks():
+    """Stacked training seeds (vmap over keys and inputs): each instance equals its own unbatched call."""
+    q, k, v, _ = _qkv(2, 9, 9)
+    keys = jax.random.split(jax.random.PRNGKey(4), 3)
+    qs = jnp.stack([q, 2 * q, -q])
+    attn = lambda q, key: flash_attention.dropout_attention(q, k, v, heads=HEADS, rate=0.3, key=key)  # noqa: E731
+    batched = jax.jit(jax.vmap(attn))(qs, keys)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(batched[i]), np.asarray(_xla(qs[i], k, v, keys[i], 0.3)), atol=2e-6)
+    grads = jax.jit(jax.vmap(jax.grad(lambda q, key: attn(q, key).sum())))(qs, keys)
+    for i in range(3):
+        np.testing.assert_allclose(np.asarray(grads[i]), np.asarray(
+            jax.grad(lambda q: _xla(q, k, v, keys[i], 0.3).sum())(qs[i])), atol=5e-6)
