@@ -372,6 +372,9 @@ CUDNN_SEPARATE_QKV = True
 # probabilities and the mask in the backward pass; the same masks). "pallas" applies with DROPOUT_BITS = "hash",
 # no mask, [B, T, D] inputs and a head width the kernels take; anything else stays on "xla".
 TRAIN_ATTENTION = "xla"
+# With "pallas", q/k/v from three projections (True) instead of slices of one fused GEMM's output, which XLA
+# copies out for the kernels (as for cuDNN, CUDNN_SEPARATE_QKV).
+FLASH_SEPARATE_QKV = False
 
 
 @functools.lru_cache(maxsize=None)
@@ -433,7 +436,7 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
     pallas = use_dropout and _pallas_train_attention(q_in, mask, d, heads)
     fused_call = not use_dropout and q_in.ndim == 3
     impl = attention_implementation((*q_in.shape[:-1], heads, dh), q_in.dtype, mask=mask) if fused_call else None
-    fuse = not (impl == "cudnn" and CUDNN_SEPARATE_QKV)
+    fuse = not (impl == "cudnn" and CUDNN_SEPARATE_QKV) and not (pallas and FLASH_SEPARATE_QKV)
     if k_in is q_in and v_in is q_in and fuse:  # self-attention: one [D, 3D] projection
         q, k, v = dense_fused([params["q"], params["k"], params["v"]], q_in)
     elif k_in is q_in and fuse:                 # positions added to queries and keys only

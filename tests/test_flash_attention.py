@@ -161,3 +161,20 @@ def test_vmap_over_seeds_gives_each_seed_its_own_masks():
     for i in range(3):
         np.testing.assert_allclose(np.asarray(grads[i]), np.asarray(
             jax.grad(lambda q: _xla(q, k, v, keys[i], 0.3).sum())(qs[i])), atol=5e-6)
+
+
+def test_three_projections_give_the_fused_projection_s_attention(monkeypatch):
+    monkeypatch.setattr(nn, "TRAIN_ATTENTION", "pallas")
+    key = jax.random.PRNGKey(2)
+    params = nn.attention_init(key, D)
+    x = jax.random.normal(key, (2, 7, D))
+    pos = jax.random.normal(jax.random.PRNGKey(3), (7, D))
+    outs = []
+    for separate in (False, True):
+        monkeypatch.setattr(nn, "FLASH_SEPARATE_QKV", separate)
+        run = jax.jit(lambda x: (nn.attention(params, x, heads=HEADS, dropout_rate=0.2, key=key, train=True),
+                                 nn.attention(params, x + pos, x + pos, x, heads=HEADS, dropout_rate=0.2, key=key,
+                                              train=True)))
+        outs.append(run(x))
+    for a, b in zip(*outs):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
