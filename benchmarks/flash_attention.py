@@ -100,9 +100,17 @@ def timing(name, t, s, batch, iters, interpret, trace_root):
     out = []
     paths = (("xla", xla_attention), ("pallas", lambda *a: pallas_attention(*a, interpret=interpret)),
              ("pallas_padded", lambda *a: padded_attention(*a, interpret=interpret)))
-    for label, attn in paths:
+    for label, attn in paths + (("pallas_packed", None),):
         row = dict(shape=name, path=label)
         try:
+            if attn is None:  # self-attention on one [B, T, 3D] projection: q/k/v read as its column blocks
+                q, k, v, do, key = args
+                qkv = jnp.concatenate([q, k, v], axis=-1)
+                packed = lambda qkv, key, interpret=interpret: flash_attention.dropout_attention_packed(  # noqa: E731
+                    (qkv,), ((0, 0), (0, 1), (0, 2)), heads=HEADS, rate=RATE, key=key, interpret=interpret)
+                out.append(timing_row(row, None, (qkv, do, key), iters, trace_root, packed=packed))
+                print(out[-1], flush=True)
+                continue
             out.append(timing_row(row, attn, args, iters, trace_root))
         except Exception as e:  # one path's failure (a lowering error) leaves the others' rows
             out.append(dict(row, error=f"{type(e).__name__}: {str(e)[:300]}"))
@@ -110,9 +118,17 @@ def timing(name, t, s, batch, iters, interpret, trace_root):
     return out
 
 
-def timing_row(row, attn, args, iters, trace_root):
-    fwd = jax.jit(lambda q, k, v, do, key: attn(q, k, v, key, HEADS, RATE))
-    both = vjp_fn(attn)
+def timing_row(row, attn, args, iters, trace_root, packed=None):
+    if packed is None:
+        fwd = jax.jit(lambda q, k, v, do, key: attn(q, k, v, key, HEADS, RATE))
+        both = vjp_fn(attn)
+    else:
+        fwd = jax.jit(lambda qkv, do, key: packed(qkv, key))
+
+        @jax.jit
+        def both(qkv, do, key):
+            out, pull = jax.vjp(lambda x: packed(x, key), qkv)
+            return out, pull(do)
     for what, fn in (("fwd", fwd), ("fwd_bwd", both)):
         call = lambda fn=fn: fn(*args)  # noqa: E731
         row[f"{what}_ms"] = 1e3 * float(np.median(time_calls(call, iters, sync=jax.block_until_ready)))

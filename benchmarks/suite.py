@@ -111,8 +111,8 @@ def _apply_variant(spec):
     if spec.get("flash_pad"):  # the kernels on q/k/v padded by XLA (plain loads) instead of masked loads
         from ditjax import flash_attention
         flash_attention.PAD_TOKENS = True
-    if spec.get("flash_separate_qkv"):  # the kernels on q/k/v from three projections, not one GEMM's slices
-        nn.FLASH_SEPARATE_QKV = True
+    if spec.get("flash_qkv"):  # "packed" (the default), "sliced" or "separate": how the kernels get q/k/v
+        nn.FLASH_QKV = spec["flash_qkv"]
 
 
 PALLAS_FFN_TILES = {"pallas_fc1": dict(bm=128, bn=256, bk=64, warps=8, stages=3, form="exp"),
@@ -842,8 +842,11 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                              train_attention="pallas"),
                   train_bf16("train_bf16_pallas_attention_padded", " (attention with dropout as Pallas kernels, "
                              "tokens padded by XLA)", train_attention="pallas", flash_pad=True),
+                  train_bf16("train_bf16_pallas_attention_sliced_qkv", " (attention with dropout as Pallas "
+                             "kernels, q/k/v sliced out of the fused projection)", train_attention="pallas",
+                             flash_qkv="sliced"),
                   train_bf16("train_bf16_pallas_attention_separate_qkv", " (attention with dropout as Pallas "
-                             "kernels, three q/k/v projections)", train_attention="pallas", flash_separate_qkv=True),
+                             "kernels, three q/k/v projections)", train_attention="pallas", flash_qkv="separate"),
                   # what all dropout costs: none at all (the attention then takes the fused, dropout-free path)
                   train_bf16("train_bf16_no_dropout", " (no dropout: a bound, not the model)",
                              cfg=dict(dropout=0.0, token_dropout=0.0, proprio_dropout=0.0)),

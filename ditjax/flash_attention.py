@@ -60,7 +60,8 @@ def keep_threshold(rate: float) -> int:
 
 
 # ----------------------------------------------------------------------------------------------- kernels
-# Refs arrive with the batch axis squeezed away: q [rows, dh], k/v [keys, dh], lse/delta [rows], key [2].
+# Refs arrive with the batch axis squeezed away: arrays [rows, width] (a program reads its head's columns, at
+# `col` heads from the left), lse/delta [rows], key [2]. Cols are (q, k, v[, o/do]) column offsets in heads.
 
 def _keep(key_ref, rows, cols, *, b, h, heads, t, s, threshold):
     """The dropout keep mask of score block (rows x cols) of head h of batch row b: nn.hash_bits' formula for
@@ -76,37 +77,38 @@ def _scores(q, k, scale):
     return lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) * scale
 
 
-def _load(ref, start, n, valid):
-    """Rows [start, start + n) of a [rows, dh] block. Where the block holds fewer rows than the padded count it
-    is an unpadded array's, so the load is masked (rows at or past `valid` read as 0); a padded block is read
-    plainly (its padding rows are zeros)."""
-    sl = pl_ds(start, n)
+def _load(ref, start, n, valid, col, dh):
+    """Rows [start, start + n) of head column block `col` of a [rows, width] block. Where the block holds fewer
+    rows than the padded count it is an unpadded array's, so the load is masked (rows at or past `valid` read
+    as 0); a padded block is read plainly (its padding rows are zeros)."""
+    sl, cs = pl_ds(start, n), pl_ds(col * dh, dh)
     if ref.shape[0] % n == 0 and ref.shape[0] >= padded_tokens(valid):
-        return ref[sl, :]
+        return ref[sl, cs]
     from jax.experimental.pallas import triton as plgpu
     rows = start + lax.broadcasted_iota(jnp.int32, (n, 1), 0)
-    return plgpu.load(ref.at[sl, :], mask=rows < valid, other=0)
+    return plgpu.load(ref.at[sl, cs], mask=rows < valid, other=0)
 
 
-def _store(ref, start, value, valid):
+def _store(ref, start, value, valid, col):
     """`_load`'s counterpart: rows at or past `valid` are not written to an unpadded block."""
-    n = value.shape[0]
-    sl = pl_ds(start, n)
+    n, dh = value.shape
+    sl, cs = pl_ds(start, n), pl_ds(col * dh, dh)
     value = value.astype(ref.dtype)
     if ref.shape[0] % n == 0 and ref.shape[0] >= padded_tokens(valid):
-        ref[sl, :] = value
+        ref[sl, cs] = value
         return
     from jax.experimental.pallas import triton as plgpu
     rows = start + lax.broadcasted_iota(jnp.int32, (n, 1), 0)
-    plgpu.store(ref.at[sl, :], value, mask=rows < valid)
+    plgpu.store(ref.at[sl, cs], value, mask=rows < valid)
 
 
-def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, t, s, rate, threshold, rows_n):
+def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, dh, cols_qkv, t, s, rate, threshold,
+                rows_n):
     r, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
-    dh = q_ref.shape[1]
+    cq, ck, cv = (c + h for c in cols_qkv)
     keys_n = padded_tokens(s)
-    q = _load(q_ref, r * rows_n, rows_n, t)
-    k, v = _load(k_ref, 0, keys_n, s), _load(v_ref, 0, keys_n, s)
+    q = _load(q_ref, r * rows_n, rows_n, t, cq, dh)
+    k, v = _load(k_ref, 0, keys_n, s, ck, dh), _load(v_ref, 0, keys_n, s, cv, dh)
     sc = _scores(q, k, 1.0 / math.sqrt(dh))
     rows = r * rows_n + lax.broadcasted_iota(jnp.int32, (rows_n,), 0)
     cols = lax.broadcasted_iota(jnp.int32, (keys_n,), 0)
@@ -119,7 +121,7 @@ def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, t, s, ra
     if rate > 0.0:
         keep = _keep(key_ref, rows, cols, b=b, h=h, heads=heads, t=t, s=s, threshold=threshold)
         p = jnp.where(keep, p.astype(jnp.float32) / (1.0 - rate), 0.0).astype(v.dtype)
-    _store(o_ref, r * rows_n, jnp.dot(p, v, preferred_element_type=jnp.float32), t)
+    _store(o_ref, r * rows_n, jnp.dot(p, v, preferred_element_type=jnp.float32), t, h)
 
 
 def _probs(key_ref, q, k, lse, rows, cols, *, b, h, heads, t, s, rate, threshold, scale):
@@ -135,17 +137,19 @@ def _dropped(x, keep, rate):
     return x if keep is None else jnp.where(keep, x / (1.0 - rate), 0.0)
 
 
-def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dk_ref, dv_ref, *, heads, t, s, rate,
-                threshold, block):
+def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, *out_refs, heads, dh, cols_qkv, outs,
+                t, s, rate, threshold, block):
+    """dK and dV of one key block; outs: which of out_refs takes dK and which dV (one ref when k and v are
+    columns of one array)."""
     j, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
-    dh = q_ref.shape[1]
+    cq, ck, cv = (c + h for c in cols_qkv)
     scale = 1.0 / math.sqrt(dh)
-    k, v = _load(k_ref, j * block, block, s), _load(v_ref, j * block, block, s)
+    k, v = _load(k_ref, j * block, block, s, ck, dh), _load(v_ref, j * block, block, s, cv, dh)
     cols = j * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
 
     def body(i, acc):
         dk, dv = acc
-        q, do = _load(q_ref, i * block, block, t), _load(do_ref, i * block, block, t)
+        q, do = _load(q_ref, i * block, block, t, cq, dh), _load(do_ref, i * block, block, t, h, dh)
         sl = pl_ds(i * block, block)
         rows = i * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
         p, keep = _probs(key_ref, q, k, lse_ref[sl], rows, cols, b=b, h=h, heads=heads, t=t, s=s, rate=rate,
@@ -158,21 +162,22 @@ def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dk_ref
         return dk, dv
     zero = jnp.zeros((block, dh), jnp.float32)
     dk, dv = lax.fori_loop(0, padded_tokens(t) // block, body, (zero, zero))
-    _store(dk_ref, j * block, dk * scale, s)
-    _store(dv_ref, j * block, dv, s)
+    _store(out_refs[outs[0]], j * block, dk * scale, s, ck)
+    _store(out_refs[outs[1]], j * block, dv, s, cv)
 
 
-def _dq_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dq_ref, *, heads, t, s, rate, threshold,
-               block):
+def _dq_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, *refs, heads, dh, cols_qkv, t, s, rate,
+               threshold, block):
+    """dQ of one row block; refs: (the aliased gradient buffer it completes, if any, then) the output."""
     r, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
-    dh = q_ref.shape[1]
+    cq, ck, cv = (c + h for c in cols_qkv)
     scale = 1.0 / math.sqrt(dh)
-    q, do = _load(q_ref, r * block, block, t), _load(do_ref, r * block, block, t)
+    q, do = _load(q_ref, r * block, block, t, cq, dh), _load(do_ref, r * block, block, t, h, dh)
     lse, delta = lse_ref[...], delta_ref[...]
     rows = r * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
 
     def body(j, dq):
-        k, v = _load(k_ref, j * block, block, s), _load(v_ref, j * block, block, s)
+        k, v = _load(k_ref, j * block, block, s, ck, dh), _load(v_ref, j * block, block, s, cv, dh)
         cols = j * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
         p, keep = _probs(key_ref, q, k, lse, rows, cols, b=b, h=h, heads=heads, t=t, s=s, rate=rate,
                          threshold=threshold, scale=scale)
@@ -180,92 +185,111 @@ def _dq_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, dq_ref,
         ds = (p * (dp - delta[:, None])).astype(k.dtype)
         return dq + jnp.dot(ds, k, preferred_element_type=jnp.float32)
     dq = lax.fori_loop(0, padded_tokens(s) // block, body, jnp.zeros((block, dh), jnp.float32))
-    _store(dq_ref, r * block, dq * scale, t)
+    _store(refs[-1], r * block, dq * scale, t, cq)
 
 
 # ----------------------------------------------------------------------------------------------- calls
 
-def _pallas(kernel, grid, in_specs, out_specs, out_shape, operands, interpret, num_warps=4):
+def _pallas(kernel, grid, in_specs, out_specs, out_shape, operands, interpret, aliases=None, num_warps=4):
     from jax.experimental import pallas as pl
     from jax.experimental.pallas import triton as plgpu
     return pl.pallas_call(kernel, out_shape=out_shape, grid=grid, in_specs=in_specs, out_specs=out_specs,
+                          input_output_aliases=aliases or {},
                           compiler_params=plgpu.CompilerParams(num_warps=num_warps, num_stages=2),
                           interpret=interpret)(*operands)
 
 
-def _specs(dh):
-    """BlockSpecs of grid (blocks, heads, B) (the first axis varies fastest in launch order, so the programs that
-    share a head's keys and values run together and find them in L2): a head's columns of a [B, rows, D] array (all its rows; programs
-    index their rows inside), a (rows,) block of a [B, H, padded rows] vector, and the whole key."""
+# BlockSpecs of grid (blocks, heads, B). The first axis varies fastest in launch order, so the programs that share a
+# head's keys and values run together and find them in L2. Arrays [B, rows, width]: a program's block is its
+# batch row, whole (it indexes its rows and its head's columns inside: pointer arithmetic, nothing is copied).
+def _rows_spec(x):
     from jax.experimental import pallas as pl
+    return pl.BlockSpec((None, *x.shape[1:]), lambda i, h, b: (b, 0, 0))
 
-    def head(x):
-        return pl.BlockSpec((None, x.shape[1], dh), lambda i, h, b: (b, 0, h))
 
-    def vector_block(rows, row_axis):
-        return pl.BlockSpec((None, None, rows), lambda i, h, b: (b, h, i if row_axis else 0))
-    return head, vector_block, pl.BlockSpec((2,), lambda i, h, b: (0,))
+def _vector_spec(rows, row_axis):  # [B, H, padded rows] -> the program's (rows,) block
+    from jax.experimental import pallas as pl
+    return pl.BlockSpec((None, None, rows), lambda i, h, b: (b, h, i if row_axis else 0))
+
+
+def _key_spec():
+    from jax.experimental import pallas as pl
+    return pl.BlockSpec((2,), lambda i, h, b: (0,))
 
 
 def _pad_rows(x, n):
     return x if x.shape[1] == n else jnp.pad(x, ((0, 0), (0, n - x.shape[1]), (0, 0)))
 
 
-def _forward(q, k, v, key_data, heads, rate, interpret):
-    bsz, t, d = q.shape
-    s = k.shape[1]
+def _forward(arrays, layout, key_data, heads, rate, t, s, interpret):
+    (aq, cq), (ak, ck), (av, cv) = layout
+    bsz, d = arrays[aq].shape[0], arrays[aq].shape[2] // _width_in_d(layout, aq)
     dh = d // heads
     tp, sp = padded_tokens(t), padded_tokens(s)
     rows = min(tp, max(16, SCORE_TILE // sp))
-    if PAD_TOKENS:
-        q, k, v = _pad_rows(q, tp), _pad_rows(k, sp), _pad_rows(v, sp)
-    head, vector_block, whole_key = _specs(dh)
-    kernel = functools.partial(_fwd_kernel, heads=heads, t=t, s=s, rate=rate, threshold=keep_threshold(rate),
-                               rows_n=rows)
-    o, lse = _pallas(kernel, (tp // rows, heads, bsz), [whole_key, head(q), head(k), head(v)],
-                     (head(q), vector_block(rows, True)),
-                     (jax.ShapeDtypeStruct(q.shape, q.dtype), jax.ShapeDtypeStruct((bsz, heads, tp), jnp.float32)),
-                     (key_data, q, k, v), interpret)
-    return o, lse, (q, k, v)
+    q, k, v = arrays[aq], arrays[ak], arrays[av]
+    kernel = functools.partial(_fwd_kernel, heads=heads, dh=dh, cols_qkv=(cq * heads, ck * heads, cv * heads),
+                               t=t, s=s, rate=rate, threshold=keep_threshold(rate), rows_n=rows)
+    o_shape = jax.ShapeDtypeStruct((bsz, q.shape[1], d), q.dtype)
+    return _pallas(kernel, (tp // rows, heads, bsz), [_key_spec(), _rows_spec(q), _rows_spec(k), _rows_spec(v)],
+                   (_rows_spec(o_shape), _vector_spec(rows, True)),
+                   (o_shape, jax.ShapeDtypeStruct((bsz, heads, tp), jnp.float32)), (key_data, q, k, v), interpret)
 
 
-def _backward(key_data, q, k, v, o, lse, do, heads, rate, t, s, interpret):
-    bsz, rows_q, d = q.shape
+def _width_in_d(layout, a):
+    """How many D-wide column blocks array a holds: the roles (q, k, v) it serves."""
+    return sum(1 for ai, _ in layout if ai == a)
+
+
+def _backward(arrays, layout, key_data, o, lse, do, heads, rate, t, s, interpret):
+    (aq, cq), (ak, ck), (av, cv) = layout
+    bsz, rows_q, d = o.shape
     dh = d // heads
     tp, sp = padded_tokens(t), padded_tokens(s)
-    if do.shape[1] != rows_q:
-        do = _pad_rows(do, rows_q)
+    do = _pad_rows(do, rows_q)
     # delta_i = sum_j P_ij dP_ij = rowsum(dO * O) per head (also with dropout: O = (P * M) V, dP = (dO V^T) * M)
     delta = (do.astype(jnp.float32) * o.astype(jnp.float32)).reshape(bsz, rows_q, heads, dh).sum(-1)
     delta = jnp.pad(delta.transpose(0, 2, 1), ((0, 0), (0, 0), (0, tp - rows_q)))
-    head, vector_block, whole_key = _specs(dh)
-    kw = dict(heads=heads, t=t, s=s, rate=rate, threshold=keep_threshold(rate), block=min(BLOCK, tp, sp))
-    bq = bk = kw["block"]
-    ops = (key_data, q, k, v, do, lse, delta)
-    in_specs = [whole_key, head(q), head(k), head(v), head(do), vector_block(tp, False), vector_block(tp, False)]
-    dk, dv = _pallas(functools.partial(_dkv_kernel, **kw), (sp // bk, heads, bsz), in_specs, (head(k), head(v)),
-                     (jax.ShapeDtypeStruct(k.shape, k.dtype), jax.ShapeDtypeStruct(v.shape, v.dtype)), ops, interpret)
-    in_specs[5:] = [vector_block(bq, True), vector_block(bq, True)]
-    dq = _pallas(functools.partial(_dq_kernel, **kw), (tp // bq, heads, bsz), in_specs, head(q),
-                 jax.ShapeDtypeStruct(q.shape, q.dtype), ops, interpret)
-    return dq[:, :t], dk[:, :s], dv[:, :s]
+    block = min(BLOCK, tp, sp)
+    kw = dict(heads=heads, dh=dh, cols_qkv=(cq * heads, ck * heads, cv * heads), t=t, s=s, rate=rate,
+              threshold=keep_threshold(rate), block=block)
+    q, k, v = arrays[aq], arrays[ak], arrays[av]
+    ops = [key_data, q, k, v, do, lse, delta]
+    specs = [_key_spec(), _rows_spec(q), _rows_spec(k), _rows_spec(v), _rows_spec(do), _vector_spec(tp, False),
+             _vector_spec(tp, False)]
+    kv_arrays = sorted({ak, av})   # the gradient buffers the dK/dV kernel writes
+    kv_shapes = tuple(jax.ShapeDtypeStruct(arrays[a].shape, arrays[a].dtype) for a in kv_arrays)
+    grads = _pallas(functools.partial(_dkv_kernel, outs=(kv_arrays.index(ak), kv_arrays.index(av)), **kw),
+                    (sp // block, heads, bsz), specs, tuple(_rows_spec(x) for x in kv_shapes), kv_shapes, ops,
+                    interpret)
+    grads = dict(zip(kv_arrays, grads))
+    specs[5:] = [_vector_spec(block, True), _vector_spec(block, True)]
+    q_shape = jax.ShapeDtypeStruct(q.shape, q.dtype)
+    if aq in grads:  # q's columns complete a buffer the dK/dV kernel began: written in place
+        ops, specs = ops + [grads[aq]], specs + [_rows_spec(q_shape)]
+        grads[aq] = _pallas(functools.partial(_dq_kernel, **kw), (tp // block, heads, bsz), specs,
+                            _rows_spec(q_shape), q_shape, ops, interpret, aliases={len(ops) - 1: 0})
+    else:
+        grads[aq] = _pallas(functools.partial(_dq_kernel, **kw), (tp // block, heads, bsz), specs,
+                            _rows_spec(q_shape), q_shape, ops, interpret)
+    return tuple(grads[a] for a in range(len(arrays)))
 
 
-@functools.partial(jax.custom_vjp, nondiff_argnums=(4, 5, 6))
-def _attention(q, k, v, key_data, heads, rate, interpret):
-    o, _, _ = _forward(q, k, v, key_data, heads, rate, interpret)
-    return o[:, :q.shape[1]]
+@functools.partial(jax.custom_vjp, nondiff_argnums=(1, 3, 4, 5, 6, 7))
+def _attention(arrays, layout, key_data, heads, rate, t, s, interpret):
+    o, _ = _forward(arrays, layout, key_data, heads, rate, t, s, interpret)
+    return o[:, :t]
 
 
-def _attention_fwd(q, k, v, key_data, heads, rate, interpret):
-    o, lse, (qp, kp, vp) = _forward(q, k, v, key_data, heads, rate, interpret)
-    return o[:, :q.shape[1]], (key_data, qp, kp, vp, o, lse, q.shape[1], k.shape[1])
+def _attention_fwd(arrays, layout, key_data, heads, rate, t, s, interpret):
+    o, lse = _forward(arrays, layout, key_data, heads, rate, t, s, interpret)
+    return o[:, :t], (arrays, key_data, o, lse)
 
 
-def _attention_bwd(heads, rate, interpret, res, do):
-    key_data, qp, kp, vp, op, lse, t, s = res
-    dq, dk, dv = _backward(key_data, qp, kp, vp, op, lse, do, heads, rate, t, s, interpret)
-    return dq, dk, dv, np.zeros(key_data.shape, jax.dtypes.float0)
+def _attention_bwd(layout, heads, rate, t, s, interpret, res, do):
+    arrays, key_data, o, lse = res
+    grads = _backward(arrays, layout, key_data, o, lse, do, heads, rate, t, s, interpret)
+    return grads, np.zeros(key_data.shape, jax.dtypes.float0)
 
 
 _attention.defvjp(_attention_fwd, _attention_bwd)
@@ -283,22 +307,56 @@ def dropout_attention(q_BTD, k_BSD, v_BSD, *, heads: int, rate: float, key, inte
             or q_BTD.shape[2] != k_BSD.shape[2]:
         raise ValueError(f"dropout_attention: expected q [B, T, D] and k, v [B, S, D], got q {q_BTD.shape}, "
                          f"k {k_BSD.shape}, v {v_BSD.shape}")
-    why = unsupported_reason(q_BTD.shape[2], heads)
+    return dropout_attention_packed((q_BTD, k_BSD, v_BSD), ((0, 0), (1, 0), (2, 0)), heads=heads, rate=rate,
+                                    key=key, interpret=interpret)
+
+
+def dropout_attention_packed(arrays, layout, *, heads: int, rate: float, key, interpret: bool | None = None):
+    """`dropout_attention` on q, k and v read as column blocks of the given arrays, so that a fused projection's
+    output needs no slicing (XLA would copy each slice out for the kernel), and the gradient comes back as one
+    array per input array (no concatenation for the fused projection's backward).
+
+    arrays: [B, rows, n * D] arrays; layout: ((array, block) of q, of k, of v), block counting D-wide column
+    blocks from the left. Self-attention on one [B, T, 3D] projection: ((0, 0), (0, 1), (0, 2)); the encoder's
+    positions on queries and keys only, [B, T, 2D] and [B, T, D]: ((0, 0), (0, 1), (1, 0)).
+    """
+    arrays = tuple(arrays)
+    layout = tuple((int(a), int(c)) for a, c in layout)
+    if len(layout) != 3 or any(not 0 <= a < len(arrays) for a, _ in layout):
+        raise ValueError(f"dropout_attention: layout must name an array for each of q, k, v, got {layout}")
+    if any(x.ndim != 3 or x.shape[0] != arrays[0].shape[0] for x in arrays):
+        raise ValueError(f"dropout_attention: arrays must be [B, rows, width] with one B, got "
+                         f"{[x.shape for x in arrays]}")
+    if any(x.dtype != arrays[0].dtype for x in arrays):
+        raise ValueError(f"dropout_attention: arrays of one dtype needed, got {[str(x.dtype) for x in arrays]}")
+    d = arrays[layout[0][0]].shape[2] // _width_in_d(layout, layout[0][0])
+    for a, x in enumerate(arrays):
+        blocks = sorted(c for ai, c in layout if ai == a)
+        if blocks != list(range(len(blocks))) or x.shape[2] != d * len(blocks):
+            raise ValueError(f"dropout_attention: array {a} of width {x.shape[2]} must hold exactly the D = {d} "
+                             f"wide blocks {blocks} of the layout {layout}")
+    t, s = arrays[layout[0][0]].shape[1], arrays[layout[1][0]].shape[1]
+    if arrays[layout[2][0]].shape[1] != s:
+        raise ValueError(f"dropout_attention: keys and values need the same length, got {s} and "
+                         f"{arrays[layout[2][0]].shape[1]}")
+    why = unsupported_reason(d, heads)
     if why:
         raise ValueError(f"dropout_attention: {why}")
     if not 0.0 <= rate < 1.0:
         raise ValueError(f"dropout_attention: rate must be in [0, 1), got {rate}")
-    b, t, _ = q_BTD.shape
-    if b * heads * t * k_BSD.shape[1] >= 2 ** 32:
-        raise ValueError(f"dropout_attention: {b * heads * t * k_BSD.shape[1]} scores do not fit a 32-bit counter")
+    b = arrays[0].shape[0]
+    if b * heads * t * s >= 2 ** 32:
+        raise ValueError(f"dropout_attention: {b * heads * t * s} scores do not fit a 32-bit counter")
     typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
     if (key.shape != () if typed else (key.shape != (2,) or key.dtype != jnp.uint32)):
         raise ValueError(f"dropout_attention: one key is needed (a raw uint32[2] key or a scalar typed key), got "
                          f"{key.dtype}{list(key.shape)}")
     key_data = (jax.random.key_data(key) if typed else key).reshape(-1)[:2].astype(jnp.uint32)
+    if PAD_TOKENS:
+        arrays = tuple(_pad_rows(x, padded_tokens(x.shape[1])) for x in arrays)
+    def run(arrays, key_data, interp):
+        return _attention(arrays, layout, key_data, heads, float(rate), t, s, interp)
     if interpret is None:  # decided when lowering: Triton for CUDA, the interpreter anywhere else
-        return jax.lax.platform_dependent(
-            q_BTD, k_BSD, v_BSD, key_data,
-            cuda=lambda *a: _attention(*a, heads, float(rate), False),
-            default=lambda *a: _attention(*a, heads, float(rate), True))
-    return _attention(q_BTD, k_BSD, v_BSD, key_data, heads, float(rate), bool(interpret))
+        return jax.lax.platform_dependent(arrays, key_data, cuda=lambda a, k: run(a, k, False),
+                                          default=lambda a, k: run(a, k, True))
+    return run(arrays, key_data, bool(interpret))

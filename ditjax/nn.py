@@ -82,13 +82,18 @@ def dense_fused(params_list, x) -> list:
     """
     if len(params_list) == 1:
         return [dense(params_list[0], x)]
+    splits = list(itertools.accumulate(p["w"].shape[1] for p in params_list))[:-1]
+    return jnp.split(dense_concat(params_list, x), splits, axis=-1)
+
+
+def dense_concat(params_list, x):
+    """`dense_fused`'s one matmul, unsplit: the layers' outputs side by side on the last axis."""
     w = jnp.concatenate([p["w"].astype(x.dtype) for p in params_list], axis=1)
     y = x @ w
     if any("b" in p for p in params_list):
         y = y + jnp.concatenate([p["b"].astype(x.dtype) if "b" in p else jnp.zeros(p["w"].shape[1], x.dtype)
                                  for p in params_list])
-    splits = list(itertools.accumulate(p["w"].shape[1] for p in params_list))[:-1]
-    return jnp.split(y, splits, axis=-1)
+    return y
 
 
 # ----------------------------------------------------------------------------------------------- convolutions
@@ -372,9 +377,10 @@ CUDNN_SEPARATE_QKV = True
 # probabilities and the mask in the backward pass; the same masks). "pallas" applies with DROPOUT_BITS = "hash",
 # no mask, [B, T, D] inputs and a head width the kernels take; anything else stays on "xla".
 TRAIN_ATTENTION = "xla"
-# With "pallas", q/k/v from three projections (True) instead of slices of one fused GEMM's output, which XLA
-# copies out for the kernels (as for cuDNN, CUDNN_SEPARATE_QKV).
-FLASH_SEPARATE_QKV = False
+# How "pallas" gets q/k/v: "packed" (the kernels read them as column blocks of the fused projection's output
+# and return its gradient whole), "sliced" (slices of that output, which XLA copies out for the kernels, and a
+# concatenated gradient) or "separate" (three projections, as CUDNN_SEPARATE_QKV does for cuDNN).
+FLASH_QKV = "packed"
 
 
 @functools.lru_cache(maxsize=None)
@@ -436,7 +442,20 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
     pallas = use_dropout and _pallas_train_attention(q_in, mask, d, heads)
     fused_call = not use_dropout and q_in.ndim == 3
     impl = attention_implementation((*q_in.shape[:-1], heads, dh), q_in.dtype, mask=mask) if fused_call else None
-    fuse = not (impl == "cudnn" and CUDNN_SEPARATE_QKV) and not (pallas and FLASH_SEPARATE_QKV)
+    if pallas and FLASH_QKV not in ("packed", "sliced", "separate"):
+        raise ValueError(f"nn.FLASH_QKV must be 'packed', 'sliced' or 'separate', got {FLASH_QKV!r}")
+    fuse = not (impl == "cudnn" and CUDNN_SEPARATE_QKV) and not (pallas and FLASH_QKV == "separate")
+    if pallas and FLASH_QKV == "packed" and k_in is q_in:  # the kernels read q/k/v as column blocks of the fused projection
+        from ditjax import flash_attention
+        if key is None:
+            raise ValueError("attention: train=True with dropout_rate > 0 needs a PRNG key")
+        if v_in is q_in:
+            arrays, layout = (dense_concat([params["q"], params["k"], params["v"]], q_in),), ((0, 0), (0, 1), (0, 2))
+        else:
+            arrays = (dense_concat([params["q"], params["k"]], q_in), dense(params["v"], v_in))
+            layout = ((0, 0), (0, 1), (1, 0))
+        out = flash_attention.dropout_attention_packed(arrays, layout, heads=heads, rate=dropout_rate, key=key)
+        return dense(params["out"], out)
     if k_in is q_in and v_in is q_in and fuse:  # self-attention: one [D, 3D] projection
         q, k, v = dense_fused([params["q"], params["k"], params["v"]], q_in)
     elif k_in is q_in and fuse:                 # positions added to queries and keys only

@@ -124,6 +124,11 @@ def test_bad_input_is_refused(monkeypatch):
         flash_attention.dropout_attention(q[0], k, v, heads=HEADS, rate=0.1, key=key)
     with pytest.raises(ValueError, match="one key is needed"):
         flash_attention.dropout_attention(q, k, v, heads=HEADS, rate=0.1, key=jax.random.split(key, 2))
+    packed = jnp.concatenate([q, k, v], axis=-1)
+    with pytest.raises(ValueError, match="must hold exactly"):   # a block of the array left out
+        flash_attention.dropout_attention_packed((packed,), ((0, 0), (0, 1), (0, 1)), heads=HEADS, rate=0.1, key=key)
+    with pytest.raises(ValueError, match="layout must name an array"):
+        flash_attention.dropout_attention_packed((packed,), ((0, 0), (0, 1), (1, 0)), heads=HEADS, rate=0.1, key=key)
     monkeypatch.setattr(nn, "TRAIN_ATTENTION", "flash")
     params = nn.attention_init(key, D)
     with pytest.raises(ValueError, match="TRAIN_ATTENTION must be 'xla' or 'pallas'"):
@@ -163,18 +168,25 @@ def test_vmap_over_seeds_gives_each_seed_its_own_masks():
             jax.grad(lambda q: _xla(q, k, v, keys[i], 0.3).sum())(qs[i])), atol=5e-6)
 
 
-def test_three_projections_give_the_fused_projection_s_attention(monkeypatch):
+def test_packed_sliced_and_separate_projections_give_one_attention(monkeypatch):
+    """Self-attention and positions on queries and keys only: outputs and gradients (parameters and input)."""
     monkeypatch.setattr(nn, "TRAIN_ATTENTION", "pallas")
     key = jax.random.PRNGKey(2)
     params = nn.attention_init(key, D)
     x = jax.random.normal(key, (2, 7, D))
     pos = jax.random.normal(jax.random.PRNGKey(3), (7, D))
-    outs = []
-    for separate in (False, True):
-        monkeypatch.setattr(nn, "FLASH_SEPARATE_QKV", separate)
-        run = jax.jit(lambda x: (nn.attention(params, x, heads=HEADS, dropout_rate=0.2, key=key, train=True),
-                                 nn.attention(params, x + pos, x + pos, x, heads=HEADS, dropout_rate=0.2, key=key,
-                                              train=True)))
-        outs.append(run(x))
-    for a, b in zip(*outs):
-        np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+
+    def loss(p, x):
+        a = nn.attention(p, x, heads=HEADS, dropout_rate=0.2, key=key, train=True)
+        b = nn.attention(p, x + pos, x + pos, x, heads=HEADS, dropout_rate=0.2, key=key, train=True)
+        return jnp.sum(a * jnp.sin(a)) + jnp.sum(b * jnp.cos(b)), (a, b)
+    results = []
+    for how in ("packed", "sliced", "separate"):
+        monkeypatch.setattr(nn, "FLASH_QKV", how)
+        results.append(jax.jit(jax.value_and_grad(loss, argnums=(0, 1), has_aux=True))(params, x))
+    monkeypatch.setattr(nn, "FLASH_QKV", "fused")
+    with pytest.raises(ValueError, match="FLASH_QKV must be"):
+        loss(params, x)
+    for other in results[1:]:
+        for a, b in zip(jax.tree_util.tree_leaves(results[0]), jax.tree_util.tree_leaves(other)):
+            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
