@@ -74,18 +74,21 @@ def model_flops(make_fn, *args) -> float:
     """`jaxpr_flops` of the model as specified, with the ResNet-18 stem counted as its direct 7x7 conv: the
     space-to-depth form that runs adds zero kernel taps and a zero channel, work the model does not need (about
     1% of a dit_release training step), and so does the phase stem at inference (`vision.STEM_PHASES`: 2.9x the
-    stem's FLOPs), so MFU counts only the model's FLOPs.
+    stem's FLOPs), so MFU counts only the model's FLOPs. Attention with dropout is counted as XLA's einsum path
+    (`nn.TRAIN_ATTENTION = "xla"`): the Pallas kernels' recomputation in the backward pass and their padded
+    tiles are not the model's work.
 
     `make_fn()` must return a fresh function: traces are cached by function identity, so tracing the function
     that is then compiled, with the flag changed, could hand its compiled program this trace's stem.
     """
-    from ditjax import vision
-    saved = vision.STEM_SPACE_TO_DEPTH, vision.STEM_PHASES
+    from ditjax import nn, vision
+    saved = vision.STEM_SPACE_TO_DEPTH, vision.STEM_PHASES, nn.TRAIN_ATTENTION
     vision.STEM_SPACE_TO_DEPTH = vision.STEM_PHASES = False
+    nn.TRAIN_ATTENTION = "xla"
     try:
         return jaxpr_flops(make_fn(), *args)
     finally:
-        vision.STEM_SPACE_TO_DEPTH, vision.STEM_PHASES = saved
+        vision.STEM_SPACE_TO_DEPTH, vision.STEM_PHASES, nn.TRAIN_ATTENTION = saved
 
 
 def _jaxpr_flops(jaxpr) -> int:

@@ -34,13 +34,17 @@ from ditjax.fused_decoder import padded_tokens, pl_ds, pl_program_id
 PHI = 0x9E3779B9        # nn.hash_bits' index multiplier
 SCORE_TILE = 8192       # most f32 scores one forward program holds ([rows, padded keys]), with 4 warps
 BLOCK = 64              # rows and keys per backward program and loop step
+MAX_KEYS = 256          # most padded keys: the forward holds a head's keys and values whole (2 x 32 KB in bf16
+                        # at 256 x 64; the largest size run on a GPU, dit_release's 148-token encoder)
 PAD_TOKENS = False      # True: pad q/k/v to the padded token count in XLA (plain loads; copies) instead of
                         # masked loads from the unpadded arrays
 _NEG = -1e30            # score of a padded key (finite: exp underflows to exactly 0)
 
 
-def unsupported_reason(d: int, heads: int) -> str | None:
-    """Why these kernels cannot run attention of this width and head count (None: they can)."""
+def unsupported_reason(d: int, heads: int, keys: int | None = None) -> str | None:
+    """Why these kernels cannot run attention of this width, head count and key count (None: they can)."""
+    if keys is not None and padded_tokens(keys) > MAX_KEYS:
+        return f"{keys} keys pad to {padded_tokens(keys)}, more than the forward kernel holds ({MAX_KEYS})"
     if d % heads:
         return f"width {d} is not divisible by {heads} heads"
     dh = d // heads
@@ -339,7 +343,7 @@ def dropout_attention_packed(arrays, layout, *, heads: int, rate: float, key, in
     if arrays[layout[2][0]].shape[1] != s:
         raise ValueError(f"dropout_attention: keys and values need the same length, got {s} and "
                          f"{arrays[layout[2][0]].shape[1]}")
-    why = unsupported_reason(d, heads)
+    why = unsupported_reason(d, heads, s)
     if why:
         raise ValueError(f"dropout_attention: {why}")
     if not 0.0 <= rate < 1.0:

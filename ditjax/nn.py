@@ -372,11 +372,15 @@ CUDNN_MIN_ROWS = 6400
 # With cuDNN, q/k/v come from three projections: slicing them out of one fused GEMM's output copies all three
 # (12.6 of 196 ms in that query). False restores the fused projection, for the A/B.
 CUDNN_SEPARATE_QKV = True
-# Training attention with dropout: "xla" (einsum -> f32 softmax -> hash mask -> einsum, differentiated by XLA)
-# or "pallas" (`ditjax.flash_attention`: Triton kernels that keep the scores on chip and recompute the
-# probabilities and the mask in the backward pass; the same masks). "pallas" applies with DROPOUT_BITS = "hash",
-# no mask, [B, T, D] inputs and a head width the kernels take; anything else stays on "xla".
-TRAIN_ATTENTION = "xla"
+# Training attention with dropout: "xla" (einsum -> f32 softmax -> hash mask -> einsum, differentiated by XLA),
+# "pallas" (`ditjax.flash_attention`: Triton kernels that keep the scores on chip and recompute the
+# probabilities and the mask in the backward pass; the same masks) or "auto" (the default: "pallas" on a CUDA GPU
+# of compute capability 8.0 or later, where Triton's bf16 dots run, "xla" elsewhere: off CUDA the kernels would
+# run in Pallas' interpreter). "pallas" applies with DROPOUT_BITS = "hash", no mask, [B, T, D] inputs and a
+# head width the kernels take; anything else stays on "xla". `dit_release` bf16 at batch 150 (H200,
+# 2026-12-25, one call): 44.09 against 45.93 ms a step back to back, 49.10 against 49.93 synced, peak memory
+# 9.99 against 11.20 GiB.
+TRAIN_ATTENTION = "auto"
 # How "pallas" gets q/k/v: "packed" (the kernels read them as column blocks of the fused projection's output
 # and return its gradient whole), "sliced" (slices of that output, which XLA copies out for the kernels, and a
 # concatenated gradient) or "separate" (three projections, as CUDNN_SEPARATE_QKV does for cuDNN).
@@ -409,15 +413,17 @@ def attention_implementation(q_shape, dtype, *, mask=None, cudnn_ok: bool | None
     return "cudnn" if (cudnn_attention_available() if cudnn_ok is None else cudnn_ok) else None
 
 
-def _pallas_train_attention(q_in, mask, d: int, heads: int) -> bool:
+def _pallas_train_attention(q_in, mask, d: int, heads: int, keys: int) -> bool:
     """Whether `attention` takes `flash_attention`'s kernels (TRAIN_ATTENTION's conditions)."""
     if TRAIN_ATTENTION == "xla":
         return False
-    if TRAIN_ATTENTION != "pallas":
-        raise ValueError(f"nn.TRAIN_ATTENTION must be 'xla' or 'pallas', got {TRAIN_ATTENTION!r}")
+    if TRAIN_ATTENTION not in ("pallas", "auto"):
+        raise ValueError(f"nn.TRAIN_ATTENTION must be 'auto', 'xla' or 'pallas', got {TRAIN_ATTENTION!r}")
+    if TRAIN_ATTENTION == "auto" and not cudnn_attention_available():  # the same test: CUDA, sm80 or later
+        return False
     from ditjax import flash_attention
     return DROPOUT_BITS == "hash" and mask is None and q_in.ndim == 3 \
-        and flash_attention.unsupported_reason(d, heads) is None
+        and flash_attention.unsupported_reason(d, heads, keys) is None
 
 
 def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=None,
@@ -439,7 +445,7 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
         return x.reshape(*x.shape[:-1], heads, dh)
 
     use_dropout = train and dropout_rate > 0.0
-    pallas = use_dropout and _pallas_train_attention(q_in, mask, d, heads)
+    pallas = use_dropout and _pallas_train_attention(q_in, mask, d, heads, k_in.shape[-2])
     fused_call = not use_dropout and q_in.ndim == 3
     impl = attention_implementation((*q_in.shape[:-1], heads, dh), q_in.dtype, mask=mask) if fused_call else None
     if pallas and FLASH_QKV not in ("packed", "sliced", "separate"):

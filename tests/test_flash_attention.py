@@ -131,7 +131,7 @@ def test_bad_input_is_refused(monkeypatch):
         flash_attention.dropout_attention_packed((packed,), ((0, 0), (0, 1), (1, 0)), heads=HEADS, rate=0.1, key=key)
     monkeypatch.setattr(nn, "TRAIN_ATTENTION", "flash")
     params = nn.attention_init(key, D)
-    with pytest.raises(ValueError, match="TRAIN_ATTENTION must be 'xla' or 'pallas'"):
+    with pytest.raises(ValueError, match="TRAIN_ATTENTION must be 'auto', 'xla' or 'pallas'"):
         nn.attention(params, q, heads=HEADS, dropout_rate=0.1, key=key, train=True)
 
 
@@ -145,6 +145,12 @@ def test_attention_keeps_the_xla_path_where_the_kernels_do_not_apply(monkeypatch
         jaxpr = str(jax.make_jaxpr(lambda x: nn.attention(params, x, dropout_rate=0.1, key=key, train=True,
                                                           **kw))(x))
         assert "pallas_call" not in jaxpr
+    monkeypatch.setattr(flash_attention, "MAX_KEYS", 4)   # more keys than the forward kernel holds
+    assert "pallas_call" not in str(jax.make_jaxpr(
+        lambda x: nn.attention(params, x, heads=HEADS, dropout_rate=0.1, key=key, train=True))(x))
+    with pytest.raises(ValueError, match="more than the forward kernel holds"):
+        flash_attention.dropout_attention(x, x, x, heads=HEADS, rate=0.1, key=key)
+    monkeypatch.setattr(flash_attention, "MAX_KEYS", 256)
     monkeypatch.setattr(nn, "DROPOUT_BITS", "threefry")  # other masks than the kernels draw
     assert "pallas_call" not in str(jax.make_jaxpr(
         lambda x: nn.attention(params, x, heads=HEADS, dropout_rate=0.1, key=key, train=True))(x))
@@ -190,3 +196,20 @@ def test_packed_sliced_and_separate_projections_give_one_attention(monkeypatch):
     for other in results[1:]:
         for a, b in zip(jax.tree_util.tree_leaves(results[0]), jax.tree_util.tree_leaves(other)):
             np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=2e-5)
+
+
+def test_auto_takes_the_kernels_on_cuda_only(monkeypatch):
+    """The default, "auto": XLA's path on this CPU (the kernels would run in Pallas' interpreter), the kernels
+    where nn.cudnn_attention_available says a CUDA GPU of compute capability 8.0+ runs."""
+    assert nn.TRAIN_ATTENTION == "auto"
+    key = jax.random.PRNGKey(0)
+    params = nn.attention_init(key, D)
+    x = jax.random.normal(key, (2, 6, D))
+
+    def jaxpr():
+        return str(jax.make_jaxpr(lambda x: nn.attention(params, x, heads=HEADS, dropout_rate=0.1, key=key,
+                                                         train=True))(x))
+    if not nn.cudnn_attention_available():
+        assert "pallas_call" not in jaxpr()
+    monkeypatch.setattr(nn, "cudnn_attention_available", lambda: True)
+    assert "pallas_call" in jaxpr()

@@ -193,3 +193,22 @@ def test_hlo_fusion_sources_name_the_lines_a_fusion_was_traced_from():
     assert info[dotted]["shape"] in prof["top"][2]["source"]
     table = profile_markdown("t", dict(summarize_kernels([], 1, 1e-3), top=prof["top"]))
     assert "traced from" in table and "nn.py:" in table
+
+
+def test_model_flops_count_attention_with_dropout_as_the_einsum_path(monkeypatch):
+    """The Pallas training attention recomputes scores in its backward pass and runs padded tiles: MFU's FLOPs
+    count the model's einsums instead, and the switch is restored."""
+    from ditjax import nn
+    monkeypatch.setattr(nn, "TRAIN_ATTENTION", "pallas")
+    params = nn.attention_init(jax.random.PRNGKey(0), 32)
+    x = jnp.ones((2, 5, 32))
+    key = jax.random.PRNGKey(1)
+
+    def make():
+        return jax.grad(lambda p, x: nn.attention(p, x, heads=2, dropout_rate=0.1, key=key, train=True).sum())
+    counted = model_flops(make, params, x)
+    assert nn.TRAIN_ATTENTION == "pallas"
+    monkeypatch.setattr(nn, "TRAIN_ATTENTION", "xla")
+    assert counted == jaxpr_flops(make(), params, x)
+    monkeypatch.setattr(nn, "TRAIN_ATTENTION", "pallas")
+    assert jaxpr_flops(make(), params, x) != counted   # what runs: the kernels' padded tiles, counted differently
