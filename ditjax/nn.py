@@ -375,8 +375,8 @@ CUDNN_SEPARATE_QKV = True
 # Training attention with dropout: "xla" (einsum -> f32 softmax -> hash mask -> einsum, differentiated by XLA),
 # "pallas" (`ditjax.flash_attention`: Triton kernels that keep the scores on chip and recompute the
 # probabilities and the mask in the backward pass; the same masks) or "auto" (the default: "pallas" on a CUDA GPU
-# of compute capability 8.0 or later, where Triton's bf16 dots run, "xla" elsewhere: off CUDA the kernels would
-# run in Pallas' interpreter). "pallas" applies with DROPOUT_BITS = "hash", no mask, [B, T, D] inputs and a
+# of compute capability 8.0 or later, where Triton's bf16 dots run, for bf16/f16 inputs; "xla" elsewhere: off
+# CUDA the kernels would run in Pallas' interpreter). "pallas" applies with DROPOUT_BITS = "hash", no mask, [B, T, D] inputs and a
 # head width the kernels take; anything else stays on "xla". `dit_release` bf16 at batch 150 (H200,
 # 2026-12-25, one call): 44.09 against 45.93 ms a step back to back, 49.10 against 49.93 synced, peak memory
 # 9.99 against 11.20 GiB.
@@ -419,8 +419,9 @@ def _pallas_train_attention(q_in, mask, d: int, heads: int, keys: int) -> bool:
         return False
     if TRAIN_ATTENTION not in ("pallas", "auto"):
         raise ValueError(f"nn.TRAIN_ATTENTION must be 'auto', 'xla' or 'pallas', got {TRAIN_ATTENTION!r}")
-    if TRAIN_ATTENTION == "auto" and not cudnn_attention_available():  # the same test: CUDA, sm80 or later
-        return False
+    if TRAIN_ATTENTION == "auto" and (jnp.dtype(q_in.dtype) not in (jnp.bfloat16, jnp.float16)
+                                      or not cudnn_attention_available()):  # the same test: CUDA, sm80 or later
+        return False  # f32 keeps the einsum path: its tiles (twice the bytes) were never compiled on a GPU
     from ditjax import flash_attention
     return DROPOUT_BITS == "hash" and mask is None and q_in.ndim == 3 \
         and flash_attention.unsupported_reason(d, heads, keys) is None

@@ -200,7 +200,7 @@ def test_packed_sliced_and_separate_projections_give_one_attention(monkeypatch):
 
 def test_auto_takes_the_kernels_on_cuda_only(monkeypatch):
     """The default, "auto": XLA's path on this CPU (the kernels would run in Pallas' interpreter), the kernels
-    where nn.cudnn_attention_available says a CUDA GPU of compute capability 8.0+ runs."""
+    for bf16 where nn.cudnn_attention_available says a CUDA GPU of compute capability 8.0+ runs."""
     assert nn.TRAIN_ATTENTION == "auto"
     key = jax.random.PRNGKey(0)
     params = nn.attention_init(key, D)
@@ -212,4 +212,6 @@ def test_auto_takes_the_kernels_on_cuda_only(monkeypatch):
     if not nn.cudnn_attention_available():
         assert "pallas_call" not in jaxpr()
     monkeypatch.setattr(nn, "cudnn_attention_available", lambda: True)
+    assert "pallas_call" not in jaxpr()            # f32: the einsum path (the measured kernels are bf16)
+    x = x.astype(jnp.bfloat16)
     assert "pallas_call" in jaxpr()
