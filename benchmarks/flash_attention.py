@@ -7,7 +7,7 @@ attentions run as einsum -> f32 softmax -> mask -> einsum (`nn.TRAIN_ATTENTION =
 the kernels (`"pallas"`) at the train step's shapes (batch 150; encoder 3 x 49 + 1 = 148 tokens, decoder 100,
 width 512, 8 heads), bf16:
 
-- agreement: in f32 at batch 8, the kernels' output and q/k/v gradients against the XLA path with the same hash
+- agreement: in f32 at batch 8, the kernels' output and q/k/v gradients (both tilings) against the XLA path with the same hash
   masks (a mask that differs anywhere shows as an O(1) difference), and in bf16 at the full batch both paths
   against the f32 XLA path;
 - time: forward alone and forward + backward (one jitted vjp) per attention call, synced after every call and
@@ -60,6 +60,15 @@ def padded_attention(q, k, v, key, heads, rate, interpret=None):
         flash_attention.PAD_TOKENS = old
 
 
+def blocks_attention(q, k, v, key, heads, rate, interpret=None):
+    """The kernels on ceil(n / 64) blocks of 64 tokens, the forward looping over key blocks (TILES = "blocks")."""
+    old, flash_attention.TILES = flash_attention.TILES, "blocks"
+    try:
+        return pallas_attention(q, k, v, key, heads, rate, interpret)
+    finally:
+        flash_attention.TILES = old
+
+
 def inputs(batch, t, s, dtype, seed=0):
     ks = jax.random.split(jax.random.PRNGKey(seed), 5)
     q, k, v = (jax.random.normal(kk, (batch, n, D), jnp.float32).astype(dtype) for kk, n in zip(ks, (t, s, s)))
@@ -81,15 +90,18 @@ def max_err(a, b):
 def check(name, t, s, batch, interpret):
     rows = {}
     pallas = vjp_fn(lambda *a: pallas_attention(*a, interpret=interpret))
+    blocks = vjp_fn(lambda *a: blocks_attention(*a, interpret=interpret))
     xla = vjp_fn(xla_attention)
     args = inputs(8, t, s, jnp.float32)
-    (o1, g1), (o2, g2) = pallas(*args), xla(*args)
-    rows["f32_same_masks"] = [max_err(o1, o2)] + [max_err(a, b) for a, b in zip(g1, g2)]
+    o2, g2 = xla(*args)
+    for label, fn in (("f32_same_masks", pallas), ("f32_same_masks_blocks", blocks)):
+        o1, g1 = fn(*args)
+        rows[label] = [max_err(o1, o2)] + [max_err(a, b) for a, b in zip(g1, g2)]
     args32 = inputs(batch, t, s, jnp.float32)
     args16 = tuple(x.astype(jnp.bfloat16) if x.dtype == jnp.float32 else x for x in args32)
     o_ref, g_ref = xla(*args32)
     scale = [float(jnp.abs(x).max()) for x in (o_ref, *g_ref)]
-    for label, fn in (("bf16_pallas", pallas), ("bf16_xla", xla)):
+    for label, fn in (("bf16_pallas", pallas), ("bf16_pallas_blocks", blocks), ("bf16_xla", xla)):
         o, g = fn(*args16)
         rows[label] = [max_err(a, b) / sc for a, b, sc in zip((o, *g), (o_ref, *g_ref), scale)]
     return rows
@@ -99,7 +111,8 @@ def timing(name, t, s, batch, iters, interpret, trace_root):
     args = inputs(batch, t, s, jnp.bfloat16)
     out = []
     paths = (("xla", xla_attention), ("pallas", lambda *a: pallas_attention(*a, interpret=interpret)),
-             ("pallas_padded", lambda *a: padded_attention(*a, interpret=interpret)))
+             ("pallas_padded", lambda *a: padded_attention(*a, interpret=interpret)),
+             ("pallas_blocks", lambda *a: blocks_attention(*a, interpret=interpret)))
     for label, attn in paths + (("pallas_packed", None),):
         row = dict(shape=name, path=label)
         try:

@@ -111,6 +111,9 @@ def _apply_variant(spec):
     if spec.get("flash_pad"):  # the kernels on q/k/v padded by XLA (plain loads) instead of masked loads
         from ditjax import flash_attention
         flash_attention.PAD_TOKENS = True
+    if spec.get("flash_tiles"):  # "pow2" (the default) or "blocks": how the kernels tile tokens
+        from ditjax import flash_attention
+        flash_attention.TILES = spec["flash_tiles"]
     if spec.get("flash_qkv"):  # "packed" (the default), "sliced" or "separate": how the kernels get q/k/v
         nn.FLASH_QKV = spec["flash_qkv"]
 
@@ -842,6 +845,8 @@ def cases(groups, ref, task, roll_steps, sc=FULL):
                              train_attention="pallas"),
                   train_bf16("train_bf16_pallas_attention_padded", " (attention with dropout as Pallas kernels, "
                              "tokens padded by XLA)", train_attention="pallas", flash_pad=True),
+                  train_bf16("train_bf16_pallas_attention_blocks", " (attention with dropout as Pallas kernels, "
+                             "tokens in blocks of 64)", train_attention="pallas", flash_tiles="blocks"),
                   train_bf16("train_bf16_pallas_attention_sliced_qkv", " (attention with dropout as Pallas "
                              "kernels, q/k/v sliced out of the fused projection)", train_attention="pallas",
                              flash_qkv="sliced"),

@@ -34,16 +34,30 @@ from ditjax.fused_decoder import padded_tokens, pl_ds, pl_program_id
 PHI = 0x9E3779B9        # nn.hash_bits' index multiplier
 SCORE_TILE = 8192       # most f32 scores one forward program holds ([rows, padded keys]), with 4 warps
 BLOCK = 64              # rows and keys per backward program and loop step
-MAX_KEYS = 256          # most padded keys: the forward holds a head's keys and values whole (2 x 32 KB in bf16
-                        # at 256 x 64; the largest size run on a GPU, dit_release's 148-token encoder)
+MAX_KEYS = 256          # most padded keys of the "pow2" forward, which holds a head's keys and values whole
+                        # (2 x 32 KB in bf16 at 256 x 64; the largest size run on a GPU: dit_release's encoder)
+# How token rows and keys are tiled: "pow2" (padded to the next power of two; the forward holds all keys in one
+# tile) or "blocks" (ceil(n / BLOCK) blocks of BLOCK; the forward loops over key blocks with an online softmax):
+# dit_release's 148-token encoder runs 256 x 256 score tiles under "pow2", 192 x 192 under "blocks".
+TILES = "pow2"
 PAD_TOKENS = False      # True: pad q/k/v to the padded token count in XLA (plain loads; copies) instead of
                         # masked loads from the unpadded arrays
 _NEG = -1e30            # score of a padded key (finite: exp underflows to exactly 0)
 
 
+def tiling(t: int, s: int) -> tuple[int, int, int]:
+    """(block, padded rows, padded keys) the kernels run for t query rows and s keys (`TILES`)."""
+    block = min(BLOCK, padded_tokens(t), padded_tokens(s))
+    if TILES == "pow2":
+        return block, padded_tokens(t), padded_tokens(s)
+    if TILES != "blocks":
+        raise ValueError(f"flash_attention.TILES must be 'pow2' or 'blocks', got {TILES!r}")
+    return block, -(-t // block) * block, -(-s // block) * block
+
+
 def unsupported_reason(d: int, heads: int, keys: int | None = None) -> str | None:
     """Why these kernels cannot run attention of this width, head count and key count (None: they can)."""
-    if keys is not None and padded_tokens(keys) > MAX_KEYS:
+    if keys is not None and TILES == "pow2" and padded_tokens(keys) > MAX_KEYS:
         return f"{keys} keys pad to {padded_tokens(keys)}, more than the forward kernel holds ({MAX_KEYS})"
     if d % heads:
         return f"width {d} is not divisible by {heads} heads"
@@ -81,24 +95,24 @@ def _scores(q, k, scale):
     return lax.dot_general(q, k, (((1,), (1,)), ((), ())), preferred_element_type=jnp.float32) * scale
 
 
-def _load(ref, start, n, valid, col, dh):
+def _load(ref, start, n, valid, col, dh, padded):
     """Rows [start, start + n) of head column block `col` of a [rows, width] block. Where the block holds fewer
     rows than the padded count it is an unpadded array's, so the load is masked (rows at or past `valid` read
     as 0); a padded block is read plainly (its padding rows are zeros)."""
     sl, cs = pl_ds(start, n), pl_ds(col * dh, dh)
-    if ref.shape[0] % n == 0 and ref.shape[0] >= padded_tokens(valid):
+    if ref.shape[0] >= padded:
         return ref[sl, cs]
     from jax.experimental.pallas import triton as plgpu
     rows = start + lax.broadcasted_iota(jnp.int32, (n, 1), 0)
     return plgpu.load(ref.at[sl, cs], mask=rows < valid, other=0)
 
 
-def _store(ref, start, value, valid, col):
+def _store(ref, start, value, valid, col, padded):
     """`_load`'s counterpart: rows at or past `valid` are not written to an unpadded block."""
     n, dh = value.shape
     sl, cs = pl_ds(start, n), pl_ds(col * dh, dh)
     value = value.astype(ref.dtype)
-    if ref.shape[0] % n == 0 and ref.shape[0] >= padded_tokens(valid):
+    if ref.shape[0] >= padded:
         ref[sl, cs] = value
         return
     from jax.experimental.pallas import triton as plgpu
@@ -106,13 +120,14 @@ def _store(ref, start, value, valid, col):
     plgpu.store(ref.at[sl, cs], value, mask=rows < valid)
 
 
-def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, dh, cols_qkv, t, s, rate, threshold,
-                rows_n):
+def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, dh, cols_qkv, t, s, tp, sp, rate,
+                threshold, rows_n):
+    """"pow2": a block of query rows against all sp keys in one tile."""
     r, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
     cq, ck, cv = (c + h for c in cols_qkv)
-    keys_n = padded_tokens(s)
-    q = _load(q_ref, r * rows_n, rows_n, t, cq, dh)
-    k, v = _load(k_ref, 0, keys_n, s, ck, dh), _load(v_ref, 0, keys_n, s, cv, dh)
+    keys_n = sp
+    q = _load(q_ref, r * rows_n, rows_n, t, cq, dh, tp)
+    k, v = _load(k_ref, 0, keys_n, s, ck, dh, sp), _load(v_ref, 0, keys_n, s, cv, dh, sp)
     sc = _scores(q, k, 1.0 / math.sqrt(dh))
     rows = r * rows_n + lax.broadcasted_iota(jnp.int32, (rows_n,), 0)
     cols = lax.broadcasted_iota(jnp.int32, (keys_n,), 0)
@@ -125,7 +140,39 @@ def _fwd_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, dh, cols
     if rate > 0.0:
         keep = _keep(key_ref, rows, cols, b=b, h=h, heads=heads, t=t, s=s, threshold=threshold)
         p = jnp.where(keep, p.astype(jnp.float32) / (1.0 - rate), 0.0).astype(v.dtype)
-    _store(o_ref, r * rows_n, jnp.dot(p, v, preferred_element_type=jnp.float32), t, h)
+    _store(o_ref, r * rows_n, jnp.dot(p, v, preferred_element_type=jnp.float32), t, h, tp)
+
+
+def _fwd_blocks_kernel(key_ref, q_ref, k_ref, v_ref, o_ref, lse_ref, *, heads, dh, cols_qkv, t, s, tp, sp, rate,
+                       threshold, rows_n):
+    """"blocks": a block of query rows, looping over key blocks of rows_n with an online softmax (running
+    maximum m, sum l and unnormalised output acc, rescaled by exp(m_old - m_new) as the maximum grows)."""
+    r, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
+    cq, ck, cv = (c + h for c in cols_qkv)
+    scale = 1.0 / math.sqrt(dh)
+    q = _load(q_ref, r * rows_n, rows_n, t, cq, dh, tp)
+    rows = r * rows_n + lax.broadcasted_iota(jnp.int32, (rows_n,), 0)
+
+    def body(j, carry):
+        m, total, acc = carry
+        k = _load(k_ref, j * rows_n, rows_n, s, ck, dh, sp)
+        v = _load(v_ref, j * rows_n, rows_n, s, cv, dh, sp)
+        cols = j * rows_n + lax.broadcasted_iota(jnp.int32, (rows_n,), 0)
+        sc = jnp.where((cols < s)[None, :], _scores(q, k, scale), _NEG)
+        m_new = jnp.maximum(m, sc.max(axis=1))
+        alpha = jnp.exp(m - m_new)
+        p = jnp.exp(sc - m_new[:, None])
+        total = total * alpha + p.sum(axis=1)
+        if rate > 0.0:
+            keep = _keep(key_ref, rows, cols, b=b, h=h, heads=heads, t=t, s=s, threshold=threshold)
+            p = jnp.where(keep, p / (1.0 - rate), 0.0)
+        acc = acc * alpha[:, None] + jnp.dot(p.astype(v.dtype), v, preferred_element_type=jnp.float32)
+        return m_new, total, acc
+    init = (jnp.full((rows_n,), _NEG, jnp.float32), jnp.zeros((rows_n,), jnp.float32),
+            jnp.zeros((rows_n, dh), jnp.float32))
+    m, total, acc = lax.fori_loop(0, sp // rows_n, body, init)
+    lse_ref[...] = m + jnp.log(total)
+    _store(o_ref, r * rows_n, acc / total[:, None], t, h, tp)
 
 
 def _probs(key_ref, q, k, lse, rows, cols, *, b, h, heads, t, s, rate, threshold, scale):
@@ -142,18 +189,18 @@ def _dropped(x, keep, rate):
 
 
 def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, *out_refs, heads, dh, cols_qkv, outs,
-                t, s, rate, threshold, block):
+                t, s, tp, sp, rate, threshold, block):
     """dK and dV of one key block; outs: which of out_refs takes dK and which dV (one ref when k and v are
     columns of one array)."""
     j, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
     cq, ck, cv = (c + h for c in cols_qkv)
     scale = 1.0 / math.sqrt(dh)
-    k, v = _load(k_ref, j * block, block, s, ck, dh), _load(v_ref, j * block, block, s, cv, dh)
+    k, v = _load(k_ref, j * block, block, s, ck, dh, sp), _load(v_ref, j * block, block, s, cv, dh, sp)
     cols = j * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
 
     def body(i, acc):
         dk, dv = acc
-        q, do = _load(q_ref, i * block, block, t, cq, dh), _load(do_ref, i * block, block, t, h, dh)
+        q, do = _load(q_ref, i * block, block, t, cq, dh, tp), _load(do_ref, i * block, block, t, h, dh, tp)
         sl = pl_ds(i * block, block)
         rows = i * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
         p, keep = _probs(key_ref, q, k, lse_ref[sl], rows, cols, b=b, h=h, heads=heads, t=t, s=s, rate=rate,
@@ -165,31 +212,31 @@ def _dkv_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, *out_r
         dk = dk + lax.dot_general(ds, q, (((0,), (0,)), ((), ())), preferred_element_type=jnp.float32)
         return dk, dv
     zero = jnp.zeros((block, dh), jnp.float32)
-    dk, dv = lax.fori_loop(0, padded_tokens(t) // block, body, (zero, zero))
-    _store(out_refs[outs[0]], j * block, dk * scale, s, ck)
-    _store(out_refs[outs[1]], j * block, dv, s, cv)
+    dk, dv = lax.fori_loop(0, tp // block, body, (zero, zero))
+    _store(out_refs[outs[0]], j * block, dk * scale, s, ck, sp)
+    _store(out_refs[outs[1]], j * block, dv, s, cv, sp)
 
 
-def _dq_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, *refs, heads, dh, cols_qkv, t, s, rate,
-               threshold, block):
+def _dq_kernel(key_ref, q_ref, k_ref, v_ref, do_ref, lse_ref, delta_ref, *refs, heads, dh, cols_qkv, t, s, tp, sp,
+               rate, threshold, block):
     """dQ of one row block; refs: (the aliased gradient buffer it completes, if any, then) the output."""
     r, h, b = pl_program_id(0), pl_program_id(1), pl_program_id(2)
     cq, ck, cv = (c + h for c in cols_qkv)
     scale = 1.0 / math.sqrt(dh)
-    q, do = _load(q_ref, r * block, block, t, cq, dh), _load(do_ref, r * block, block, t, h, dh)
+    q, do = _load(q_ref, r * block, block, t, cq, dh, tp), _load(do_ref, r * block, block, t, h, dh, tp)
     lse, delta = lse_ref[...], delta_ref[...]
     rows = r * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
 
     def body(j, dq):
-        k, v = _load(k_ref, j * block, block, s, ck, dh), _load(v_ref, j * block, block, s, cv, dh)
+        k, v = _load(k_ref, j * block, block, s, ck, dh, sp), _load(v_ref, j * block, block, s, cv, dh, sp)
         cols = j * block + lax.broadcasted_iota(jnp.int32, (block,), 0)
         p, keep = _probs(key_ref, q, k, lse, rows, cols, b=b, h=h, heads=heads, t=t, s=s, rate=rate,
                          threshold=threshold, scale=scale)
         dp = _dropped(_scores(do, v, 1.0), keep, rate)
         ds = (p * (dp - delta[:, None])).astype(k.dtype)
         return dq + jnp.dot(ds, k, preferred_element_type=jnp.float32)
-    dq = lax.fori_loop(0, padded_tokens(s) // block, body, jnp.zeros((block, dh), jnp.float32))
-    _store(refs[-1], r * block, dq * scale, t, cq)
+    dq = lax.fori_loop(0, sp // block, body, jnp.zeros((block, dh), jnp.float32))
+    _store(refs[-1], r * block, dq * scale, t, cq, tp)
 
 
 # ----------------------------------------------------------------------------------------------- calls
@@ -229,11 +276,12 @@ def _forward(arrays, layout, key_data, heads, rate, t, s, interpret):
     (aq, cq), (ak, ck), (av, cv) = layout
     bsz, d = arrays[aq].shape[0], arrays[aq].shape[2] // _width_in_d(layout, aq)
     dh = d // heads
-    tp, sp = padded_tokens(t), padded_tokens(s)
-    rows = min(tp, max(16, SCORE_TILE // sp))
+    block, tp, sp = tiling(t, s)
+    rows = min(tp, max(16, SCORE_TILE // sp)) if TILES == "pow2" else block
     q, k, v = arrays[aq], arrays[ak], arrays[av]
-    kernel = functools.partial(_fwd_kernel, heads=heads, dh=dh, cols_qkv=(cq * heads, ck * heads, cv * heads),
-                               t=t, s=s, rate=rate, threshold=keep_threshold(rate), rows_n=rows)
+    kernel = functools.partial(_fwd_kernel if TILES == "pow2" else _fwd_blocks_kernel, heads=heads, dh=dh,
+                               cols_qkv=(cq * heads, ck * heads, cv * heads), t=t, s=s, tp=tp, sp=sp, rate=rate,
+                               threshold=keep_threshold(rate), rows_n=rows)
     o_shape = jax.ShapeDtypeStruct((bsz, q.shape[1], d), q.dtype)
     return _pallas(kernel, (tp // rows, heads, bsz), [_key_spec(), _rows_spec(q), _rows_spec(k), _rows_spec(v)],
                    (_rows_spec(o_shape), _vector_spec(rows, True)),
@@ -249,13 +297,12 @@ def _backward(arrays, layout, key_data, o, lse, do, heads, rate, t, s, interpret
     (aq, cq), (ak, ck), (av, cv) = layout
     bsz, rows_q, d = o.shape
     dh = d // heads
-    tp, sp = padded_tokens(t), padded_tokens(s)
+    block, tp, sp = tiling(t, s)
     do = _pad_rows(do, rows_q)
     # delta_i = sum_j P_ij dP_ij = rowsum(dO * O) per head (also with dropout: O = (P * M) V, dP = (dO V^T) * M)
     delta = (do.astype(jnp.float32) * o.astype(jnp.float32)).reshape(bsz, rows_q, heads, dh).sum(-1)
     delta = jnp.pad(delta.transpose(0, 2, 1), ((0, 0), (0, 0), (0, tp - rows_q)))
-    block = min(BLOCK, tp, sp)
-    kw = dict(heads=heads, dh=dh, cols_qkv=(cq * heads, ck * heads, cv * heads), t=t, s=s, rate=rate,
+    kw = dict(heads=heads, dh=dh, cols_qkv=(cq * heads, ck * heads, cv * heads), t=t, s=s, tp=tp, sp=sp, rate=rate,
               threshold=keep_threshold(rate), block=block)
     q, k, v = arrays[aq], arrays[ak], arrays[av]
     ops = [key_data, q, k, v, do, lse, delta]
@@ -357,7 +404,8 @@ def dropout_attention_packed(arrays, layout, *, heads: int, rate: float, key, in
                          f"{key.dtype}{list(key.shape)}")
     key_data = (jax.random.key_data(key) if typed else key).reshape(-1)[:2].astype(jnp.uint32)
     if PAD_TOKENS:
-        arrays = tuple(_pad_rows(x, padded_tokens(x.shape[1])) for x in arrays)
+        _, tp, sp = tiling(t, s)
+        arrays = tuple(_pad_rows(x, tp if a == layout[0][0] else sp) for a, x in enumerate(arrays))
     def run(arrays, key_data, interp):
         return _attention(arrays, layout, key_data, heads, float(rate), t, s, interp)
     if interpret is None:  # decided when lowering: Triton for CUDA, the interpreter anywhere else

@@ -37,11 +37,18 @@ def _value_and_grads(attn, q, k, v, w):
     return jax.jit(jax.value_and_grad(loss, argnums=(0, 1, 2)))(q, k, v)
 
 
-@pytest.mark.parametrize("t, s, block, score_tile", [(10, 20, 64, 8192),    # one block, both axes padded
-                                                     (37, 45, 16, 256)])    # several row and key blocks
-@pytest.mark.parametrize("rate, pad", [(0.0, False), (0.3, False), (0.3, True)])
-def test_kernels_match_the_xla_path_with_the_same_masks(t, s, block, score_tile, rate, pad, monkeypatch):
-    """Masked loads from the unpadded arrays, and plain loads from XLA-padded ones (PAD_TOKENS)."""
+CASES = [(t, s, block, tile, rate, pad, "pow2") for t, s, block, tile in [(10, 20, 64, 8192),  # one block, padded
+                                                                           (37, 45, 16, 256)]  # several blocks
+         for rate, pad in [(0.0, False), (0.3, False), (0.3, True)]]
+CASES += [(37, 45, 16, 256, rate, pad, "blocks") for rate, pad in [(0.0, False), (0.3, False), (0.3, True)]]
+CASES += [(10, 70, 16, 256, 0.3, False, "blocks")]   # cross-attention shapes: 1 row block, 5 key blocks
+
+
+@pytest.mark.parametrize("t, s, block, score_tile, rate, pad, tiles", CASES)
+def test_kernels_match_the_xla_path_with_the_same_masks(t, s, block, score_tile, rate, pad, tiles, monkeypatch):
+    """Masked loads from the unpadded arrays, and plain loads from XLA-padded ones (PAD_TOKENS); tiles padded
+    to powers of two, and ceil(n / block) blocks with the online-softmax forward."""
+    monkeypatch.setattr(flash_attention, "TILES", tiles)
     monkeypatch.setattr(flash_attention, "PAD_TOKENS", pad)
     monkeypatch.setattr(flash_attention, "BLOCK", block)
     monkeypatch.setattr(flash_attention, "SCORE_TILE", score_tile)
@@ -129,6 +136,10 @@ def test_bad_input_is_refused(monkeypatch):
         flash_attention.dropout_attention_packed((packed,), ((0, 0), (0, 1), (0, 1)), heads=HEADS, rate=0.1, key=key)
     with pytest.raises(ValueError, match="layout must name an array"):
         flash_attention.dropout_attention_packed((packed,), ((0, 0), (0, 1), (1, 0)), heads=HEADS, rate=0.1, key=key)
+    monkeypatch.setattr(flash_attention, "TILES", "square")
+    with pytest.raises(ValueError, match="TILES must be 'pow2' or 'blocks'"):
+        flash_attention.dropout_attention(q, k, v, heads=HEADS, rate=0.1, key=key)
+    monkeypatch.setattr(flash_attention, "TILES", "pow2")
     monkeypatch.setattr(nn, "TRAIN_ATTENTION", "flash")
     params = nn.attention_init(key, D)
     with pytest.raises(ValueError, match="TRAIN_ATTENTION must be 'auto', 'xla' or 'pallas'"):
