@@ -7,8 +7,10 @@ registers: the forward writes the output and one log-sum-exp a query row; the ba
 probabilities from them (the FlashAttention recipe) and the dropout mask from `nn.hash_bits`' formula for the
 element's index in [B, H, T, S], so the masks are exactly those of the XLA path under `nn.DROPOUT_BITS = "hash"`.
 
-Kernels (grids over row or key blocks x heads x batch; tokens padded to a power of two, Triton's tile rule):
-1. `_fwd_kernel`: a block of query rows against all keys; output rows and their log-sum-exp.
+Kernels (grids over row or key blocks x heads x batch; tokens padded per `TILES`: to a power of two, or to whole
+blocks of 64, since Triton's tensors must be powers of two):
+1. `_fwd_kernel` ("pow2"): a block of query rows against all keys in one tile; output rows and their
+   log-sum-exp. `_fwd_blocks_kernel` ("blocks"): the same, looping over key blocks with an online softmax.
 2. `_dkv_kernel`: a block of keys against all query rows, looping over row blocks: dK and dV.
 3. `_dq_kernel`: a block of query rows, looping over key blocks: dQ.
 
@@ -70,11 +72,6 @@ def unsupported_reason(d: int, heads: int, keys: int | None = None) -> str | Non
     except ImportError as e:  # pragma: no cover - jax without Pallas
         return f"jax.experimental.pallas is unavailable ({e})"
     return None
-
-
-def keep_threshold(rate: float) -> int:
-    """keep an element where its hash bits are below this: P(keep) = 1 - rate (as `nn._hash_keep`)."""
-    return min(round((1.0 - rate) * 2 ** 32), 2 ** 32 - 1)
 
 
 # ----------------------------------------------------------------------------------------------- kernels
@@ -281,7 +278,7 @@ def _forward(arrays, layout, key_data, heads, rate, t, s, interpret):
     q, k, v = arrays[aq], arrays[ak], arrays[av]
     kernel = functools.partial(_fwd_kernel if TILES == "pow2" else _fwd_blocks_kernel, heads=heads, dh=dh,
                                cols_qkv=(cq * heads, ck * heads, cv * heads), t=t, s=s, tp=tp, sp=sp, rate=rate,
-                               threshold=keep_threshold(rate), rows_n=rows)
+                               threshold=nn.hash_keep_threshold(rate), rows_n=rows)
     o_shape = jax.ShapeDtypeStruct((bsz, q.shape[1], d), q.dtype)
     return _pallas(kernel, (tp // rows, heads, bsz), [_key_spec(), _rows_spec(q), _rows_spec(k), _rows_spec(v)],
                    (_rows_spec(o_shape), _vector_spec(rows, True)),
@@ -303,7 +300,7 @@ def _backward(arrays, layout, key_data, o, lse, do, heads, rate, t, s, interpret
     delta = (do.astype(jnp.float32) * o.astype(jnp.float32)).reshape(bsz, rows_q, heads, dh).sum(-1)
     delta = jnp.pad(delta.transpose(0, 2, 1), ((0, 0), (0, 0), (0, tp - rows_q)))
     kw = dict(heads=heads, dh=dh, cols_qkv=(cq * heads, ck * heads, cv * heads), t=t, s=s, tp=tp, sp=sp, rate=rate,
-              threshold=keep_threshold(rate), block=block)
+              threshold=nn.hash_keep_threshold(rate), block=block)
     q, k, v = arrays[aq], arrays[ak], arrays[av]
     ops = [key_data, q, k, v, do, lse, delta]
     specs = [_key_spec(), _rows_spec(q), _rows_spec(k), _rows_spec(v), _rows_spec(do), _vector_spec(tp, False),

@@ -326,9 +326,13 @@ def dropout(x, rate: float, *, key=None, train: bool = False):
     return jnp.where(keep, x / (1.0 - rate), 0).astype(x.dtype)
 
 
+def hash_keep_threshold(rate: float) -> int:
+    """Hash dropout keeps an element where its `hash_bits` are below this: P(keep) = 1 - rate to within 2^-32."""
+    return min(round((1.0 - rate) * 2 ** 32), 2 ** 32 - 1)
+
+
 def _hash_keep(key, shape, rate: float):
-    """keep where bits < (1 - rate) * 2^32: P(keep) = 1 - rate to within 2^-32."""
-    return hash_bits(key, shape) < jnp.uint32(min(round((1.0 - rate) * 2 ** 32), 2 ** 32 - 1))
+    return hash_bits(key, shape) < jnp.uint32(hash_keep_threshold(rate))
 
 
 @functools.partial(jax.custom_vjp, nondiff_argnums=(2,))
