@@ -7,9 +7,9 @@ attentions run as einsum -> f32 softmax -> mask -> einsum (`nn.TRAIN_ATTENTION =
 the kernels (`"pallas"`) at the train step's shapes (batch 150; encoder 3 x 49 + 1 = 148 tokens, decoder 100,
 width 512, 8 heads), bf16:
 
-- agreement: in f32 at batch 8, the kernels' output and q/k/v gradients (both tilings) against the XLA path with the same hash
-  masks (a mask that differs anywhere shows as an O(1) difference), and in bf16 at the full batch both paths
-  against the f32 XLA path;
+- agreement: in f32 at batch 8, the kernels' output and q/k/v gradients (both tilings) against the XLA path
+  with the same hash masks (a mask that differs anywhere shows as an O(1) difference), and in bf16 at the full
+  batch both paths against the f32 XLA path;
 - time: forward alone and forward + backward (one jitted vjp) per attention call, synced after every call and
   back to back, plus a kernel profile of the forward + backward.
 
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import tempfile
 from pathlib import Path
 
@@ -37,36 +36,27 @@ SHAPES = {"encoder": (148, 148), "decoder": (100, 100)}
 
 def xla_attention(q, k, v, key, heads, rate):
     """nn.attention's dropout path after the projections (hash masks), on [B, T, D] q/k/v."""
-    b, t, d = q.shape
-    dh = d // heads
-
-    def split(x):
-        return x.reshape(*x.shape[:-1], heads, dh)
-    logits = jnp.einsum("bthd,bshd->bhts", split(q), split(k), preferred_element_type=jnp.float32) / math.sqrt(dh)
-    probs = nn.dropout(jax.nn.softmax(logits, axis=-1).astype(v.dtype), rate, key=key, train=True)
-    return jnp.einsum("bhts,bshd->bthd", probs, split(v)).reshape(b, t, d)
+    return nn.einsum_attention(q, k, v, heads=heads, dropout_rate=rate, key=key, train=True)
 
 
 def pallas_attention(q, k, v, key, heads, rate, interpret=None):
     return flash_attention.dropout_attention(q, k, v, heads=heads, rate=rate, key=key, interpret=interpret)
 
 
-def padded_attention(q, k, v, key, heads, rate, interpret=None):
-    """The kernels on q/k/v padded by XLA to the padded token count (flash_attention.PAD_TOKENS)."""
-    old, flash_attention.PAD_TOKENS = flash_attention.PAD_TOKENS, True
-    try:
-        return pallas_attention(q, k, v, key, heads, rate, interpret)
-    finally:
-        flash_attention.PAD_TOKENS = old
+def _with_setting(name, value):
+    """pallas_attention with flash_attention.<name> set to value while it is traced."""
+    def attn(q, k, v, key, heads, rate, interpret=None):
+        old = getattr(flash_attention, name)
+        setattr(flash_attention, name, value)
+        try:
+            return pallas_attention(q, k, v, key, heads, rate, interpret)
+        finally:
+            setattr(flash_attention, name, old)
+    return attn
 
 
-def blocks_attention(q, k, v, key, heads, rate, interpret=None):
-    """The kernels on ceil(n / 64) blocks of 64 tokens, the forward looping over key blocks (TILES = "blocks")."""
-    old, flash_attention.TILES = flash_attention.TILES, "blocks"
-    try:
-        return pallas_attention(q, k, v, key, heads, rate, interpret)
-    finally:
-        flash_attention.TILES = old
+padded_attention = _with_setting("PAD_TOKENS", True)   # q/k/v padded by XLA to the padded token count
+blocks_attention = _with_setting("TILES", "blocks")    # ceil(n / 64) blocks, the forward looping over key blocks
 
 
 def inputs(batch, t, s, dtype, seed=0):

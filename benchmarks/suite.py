@@ -108,11 +108,10 @@ def _apply_variant(spec):
         nn.DROPOUT_BITS = spec["dropout_bits"]
     if spec.get("train_attention"):  # "xla" or "pallas" (ditjax.flash_attention's kernels)
         nn.TRAIN_ATTENTION = spec["train_attention"]
+    from ditjax import flash_attention
     if spec.get("flash_pad"):  # the kernels on q/k/v padded by XLA (plain loads) instead of masked loads
-        from ditjax import flash_attention
         flash_attention.PAD_TOKENS = True
     if spec.get("flash_tiles"):  # "pow2" (the default) or "blocks": how the kernels tile tokens
-        from ditjax import flash_attention
         flash_attention.TILES = spec["flash_tiles"]
     if spec.get("flash_qkv"):  # "packed" (the default), "sliced" or "separate": how the kernels get q/k/v
         nn.FLASH_QKV = spec["flash_qkv"]

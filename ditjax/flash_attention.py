@@ -33,7 +33,6 @@ from jax import lax
 from ditjax import nn
 from ditjax.fused_decoder import padded_tokens, pl_ds, pl_program_id
 
-PHI = 0x9E3779B9        # nn.hash_bits' index multiplier
 SCORE_TILE = 8192       # most f32 scores one forward program holds ([rows, padded keys]), with 4 warps
 BLOCK = 64              # rows and keys per backward program and loop step
 MAX_KEYS = 256          # most padded keys of the "pow2" forward, which holds a head's keys and values whole
@@ -84,8 +83,7 @@ def _keep(key_ref, rows, cols, *, b, h, heads, t, s, threshold):
     k0, k1 = key_ref[0], key_ref[1]
     base = ((b * heads + h) * t).astype(jnp.uint32)
     index = (base + rows.astype(jnp.uint32)[:, None]) * jnp.uint32(s) + cols.astype(jnp.uint32)[None, :]
-    bits = nn.fmix32(nn.fmix32(index * jnp.uint32(PHI) + k0) ^ k1)
-    return bits < jnp.uint32(threshold)
+    return nn.hash_of_index(index, k0, k1) < jnp.uint32(threshold)
 
 
 def _scores(q, k, scale):
@@ -247,8 +245,8 @@ def _pallas(kernel, grid, in_specs, out_specs, out_shape, operands, interpret, a
                           interpret=interpret)(*operands)
 
 
-# BlockSpecs of grid (blocks, heads, B). The first axis varies fastest in launch order, so the programs that share a
-# head's keys and values run together and find them in L2. Arrays [B, rows, width]: a program's block is its
+# BlockSpecs of grid (blocks, heads, B). The first axis varies fastest in launch order, so the programs that
+# share a head's keys and values run together and find them in L2. Arrays [B, rows, width]: a program's block is its
 # batch row, whole (it indexes its rows and its head's columns inside: pointer arithmetic, nothing is copied).
 def _rows_spec(x):
     from jax.experimental import pallas as pl
@@ -395,14 +393,11 @@ def dropout_attention_packed(arrays, layout, *, heads: int, rate: float, key, in
     b = arrays[0].shape[0]
     if b * heads * t * s >= 2 ** 32:
         raise ValueError(f"dropout_attention: {b * heads * t * s} scores do not fit a 32-bit counter")
-    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
-    if (key.shape != () if typed else (key.shape != (2,) or key.dtype != jnp.uint32)):
-        raise ValueError(f"dropout_attention: one key is needed (a raw uint32[2] key or a scalar typed key), got "
-                         f"{key.dtype}{list(key.shape)}")
-    key_data = (jax.random.key_data(key) if typed else key).reshape(-1)[:2].astype(jnp.uint32)
+    key_data = nn.hash_key_words(key, "dropout_attention")
     if PAD_TOKENS:
         _, tp, sp = tiling(t, s)
         arrays = tuple(_pad_rows(x, tp if a == layout[0][0] else sp) for a, x in enumerate(arrays))
+
     def run(arrays, key_data, interp):
         return _attention(arrays, layout, key_data, heads, float(rate), t, s, interp)
     if interpret is None:  # decided when lowering: Triton for CUDA, the interpreter anywhere else

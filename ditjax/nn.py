@@ -293,22 +293,37 @@ def fmix32(h):
     return h ^ (h >> 16)
 
 
+HASH_PHI = 0x9E3779B9  # hash_bits' index multiplier (2^32 / golden ratio)
+
+
+def hash_key_words(key, who: str = "hash_bits") -> jax.Array:
+    """The two uint32 words (k0, k1) `hash_bits` keys its hash with, from one raw uint32[2] key or one typed
+    key; `who` names the caller in the error for anything else (a batch of keys needs vmap)."""
+    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
+    if (key.shape != () if typed else (key.shape != (2,) or key.dtype != jnp.uint32)):
+        raise ValueError(f"{who}: one key is needed (a raw uint32[2] key or a scalar typed key), got "
+                         f"{key.dtype}{list(key.shape)}; vmap over a batch of keys")
+    data = (jax.random.key_data(key) if typed else key).reshape(-1).astype(jnp.uint32)
+    if data.shape[0] < 2:
+        raise ValueError(f"{who}: a key of at least two uint32 words is needed, got {data.shape[0]}")
+    return data[:2]
+
+
+def hash_of_index(index, k0, k1):
+    """`hash_bits`' value for uint32 element indices: fmix32(fmix32(index * phi + k0) ^ k1). Shared with the
+    Pallas attention kernels (`ditjax.flash_attention`), which draw the same masks inside their tiles."""
+    return fmix32(fmix32(index * jnp.uint32(HASH_PHI) + k0) ^ k1)
+
+
 def hash_bits(key, shape) -> jax.Array:
     """uint32 bits of `shape` as a counter-based hash: element n gets fmix32(fmix32(n * phi + k0) ^ k1), with
     (k0, k1) the key's two words (a raw uint32[2] key or a typed threefry key) and phi = 0x9E3779B9. An
     elementwise function of the index, so XLA computes it inside the consumer's fusion."""
-    typed = jnp.issubdtype(key.dtype, jax.dtypes.prng_key)
-    if (key.shape != () if typed else (key.shape != (2,) or key.dtype != jnp.uint32)):
-        raise ValueError(f"hash_bits: one key is needed (a raw uint32[2] key or a scalar typed key), got "
-                         f"{key.dtype}{list(key.shape)}; vmap over a batch of keys")
-    data = (jax.random.key_data(key) if typed else key).reshape(-1).astype(jnp.uint32)
-    if data.shape[0] < 2:
-        raise ValueError(f"hash_bits: a key of at least two uint32 words is needed, got {data.shape[0]}")
+    k0, k1 = hash_key_words(key)
     n = math.prod(shape)
     if n >= 2 ** 32:
         raise ValueError(f"hash_bits: {n} elements do not fit a 32-bit counter")
-    index = jax.lax.iota(jnp.uint32, n).reshape(shape)
-    return fmix32(fmix32(index * jnp.uint32(0x9E3779B9) + data[0]) ^ data[1])
+    return hash_of_index(jax.lax.iota(jnp.uint32, n).reshape(shape), k0, k1)
 
 
 def dropout(x, rate: float, *, key=None, train: bool = False):
@@ -380,10 +395,10 @@ CUDNN_SEPARATE_QKV = True
 # "pallas" (`ditjax.flash_attention`: Triton kernels that keep the scores on chip and recompute the
 # probabilities and the mask in the backward pass; the same masks) or "auto" (the default: "pallas" on a CUDA GPU
 # of compute capability 8.0 or later, where Triton's bf16 dots run, for bf16/f16 inputs; "xla" elsewhere: off
-# CUDA the kernels would run in Pallas' interpreter). "pallas" applies with DROPOUT_BITS = "hash", no mask, [B, T, D] inputs and a
-# head width the kernels take; anything else stays on "xla". `dit_release` bf16 at batch 150 (H200,
-# 2026-12-25, one call): 44.09 against 45.93 ms a step back to back, 49.10 against 49.93 synced, peak memory
-# 9.99 against 11.20 GiB.
+# CUDA the kernels would run in Pallas' interpreter). "pallas" applies with DROPOUT_BITS = "hash", no mask,
+# [B, T, D] inputs and a head width the kernels take; anything else stays on "xla". `dit_release` bf16 at
+# batch 150 (H200, 2026-12-25, one call): 44.09 against 45.93 ms a step back to back, 49.10 against 49.93
+# synced, peak memory 9.99 against 11.20 GiB.
 TRAIN_ATTENTION = "auto"
 # How "pallas" gets q/k/v: "packed" (the kernels read them as column blocks of the fused projection's output
 # and return its gradient whole), "sliced" (slices of that output, which XLA copies out for the kernels, and a
@@ -453,13 +468,14 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
     pallas = use_dropout and _pallas_train_attention(q_in, mask, d, heads, k_in.shape[-2])
     fused_call = not use_dropout and q_in.ndim == 3
     impl = attention_implementation((*q_in.shape[:-1], heads, dh), q_in.dtype, mask=mask) if fused_call else None
-    if pallas and FLASH_QKV not in ("packed", "sliced", "separate"):
-        raise ValueError(f"nn.FLASH_QKV must be 'packed', 'sliced' or 'separate', got {FLASH_QKV!r}")
-    fuse = not (impl == "cudnn" and CUDNN_SEPARATE_QKV) and not (pallas and FLASH_QKV == "separate")
-    if pallas and FLASH_QKV == "packed" and k_in is q_in:  # the kernels read q/k/v as column blocks of the fused projection
+    if pallas:
         from ditjax import flash_attention
+        if FLASH_QKV not in ("packed", "sliced", "separate"):
+            raise ValueError(f"nn.FLASH_QKV must be 'packed', 'sliced' or 'separate', got {FLASH_QKV!r}")
         if key is None:
             raise ValueError("attention: train=True with dropout_rate > 0 needs a PRNG key")
+    fuse = not (impl == "cudnn" and CUDNN_SEPARATE_QKV) and not (pallas and FLASH_QKV == "separate")
+    if pallas and FLASH_QKV == "packed" and k_in is q_in:  # q/k/v read as column blocks of the fused projection
         if v_in is q_in:
             arrays, layout = (dense_concat([params["q"], params["k"], params["v"]], q_in),), ((0, 0), (0, 1), (0, 2))
         else:
@@ -473,24 +489,34 @@ def attention(params: Params, q_in, k_in=None, v_in=None, *, heads: int, mask=No
         (q, k), v = dense_fused([params["q"], params["k"]], q_in), dense(params["v"], v_in)
     else:
         q, k, v = dense(params["q"], q_in), dense(params["k"], k_in), dense(params["v"], v_in)
-    if pallas:  # scores, softmax and mask on chip (flash_attention): the same masks as the path below
-        from ditjax import flash_attention
-        if key is None:
-            raise ValueError("attention: train=True with dropout_rate > 0 needs a PRNG key")
+    if pallas:  # scores, softmax and mask on chip (flash_attention): the same masks as einsum_attention's
         out = flash_attention.dropout_attention(q, k, v, heads=heads, rate=dropout_rate, key=key)
-        return dense(params["out"], out)
-    q, k, v = split(q), split(k), split(v)
-    if fused_call:
-        out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=impl)
+    elif fused_call:
+        out = jax.nn.dot_product_attention(split(q), split(k), split(v), mask=mask, implementation=impl)
+        out = out.reshape(*out.shape[:-2], d)
     else:
-        # logits accumulated and kept in f32 (a bf16 einsum output would round them, unlike the sampling path)
-        logits = jnp.einsum("...thd,...shd->...hts", q, k, preferred_element_type=jnp.float32) / math.sqrt(dh)
-        if mask is not None:
-            logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
-        probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
-        probs = dropout(probs, dropout_rate, key=key, train=use_dropout)
-        out = jnp.einsum("...hts,...shd->...thd", probs, v)
-    return dense(params["out"], out.reshape(*out.shape[:-2], d))
+        out = einsum_attention(q, k, v, heads=heads, mask=mask, dropout_rate=dropout_rate, key=key,
+                               train=use_dropout)
+    return dense(params["out"], out)
+
+
+def einsum_attention(q, k, v, *, heads: int, mask=None, dropout_rate: float = 0.0, key=None, train: bool = False):
+    """`attention` after its projections as einsums: q [..., T, D], k / v [..., S, D] -> [..., T, D], with
+    dropout on the probabilities (the path training takes with TRAIN_ATTENTION = "xla")."""
+    d = q.shape[-1]
+    dh = d // heads
+
+    def split(x):  # [..., T, D] -> [..., T, H, Dh]
+        return x.reshape(*x.shape[:-1], heads, dh)
+    # logits accumulated and kept in f32 (a bf16 einsum output would round them, unlike the sampling path)
+    logits = jnp.einsum("...thd,...shd->...hts", split(q), split(k), preferred_element_type=jnp.float32)
+    logits = logits / math.sqrt(dh)
+    if mask is not None:
+        logits = jnp.where(mask, logits, jnp.finfo(jnp.float32).min)
+    probs = jax.nn.softmax(logits, axis=-1).astype(v.dtype)
+    probs = dropout(probs, dropout_rate, key=key, train=train)
+    out = jnp.einsum("...hts,...shd->...thd", probs, split(v))
+    return out.reshape(*out.shape[:-2], d)
 
 
 # ----------------------------------------------------------------------------------------------- MLP

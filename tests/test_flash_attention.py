@@ -1,7 +1,6 @@
 """Training attention with dropout as Pallas kernels (Pallas' interpreter on the CPU): the same function, the
 same masks and the same gradients as nn.attention's XLA path, across padded and multi-block shapes."""
 
-import math
 
 import jax
 import jax.numpy as jnp
@@ -15,15 +14,8 @@ D, HEADS = 32, 2   # head width 16: the kernels' smallest
 
 
 def _xla(q, k, v, key, rate):
-    """nn.attention's dropout path after its projections, on [B, T, D] q/k/v (hash masks)."""
-    b, t, d = q.shape
-    dh = d // HEADS
-
-    def split(x):
-        return x.reshape(*x.shape[:-1], HEADS, dh)
-    logits = jnp.einsum("bthd,bshd->bhts", split(q), split(k), preferred_element_type=jnp.float32) / math.sqrt(dh)
-    probs = nn.dropout(jax.nn.softmax(logits, axis=-1).astype(v.dtype), rate, key=key, train=rate > 0)
-    return jnp.einsum("bhts,bshd->bthd", probs, split(v)).reshape(b, t, d)
+    """nn.attention's einsum path after its projections, on [B, T, D] q/k/v (hash masks)."""
+    return nn.einsum_attention(q, k, v, heads=HEADS, dropout_rate=rate, key=key, train=rate > 0)
 
 
 def _qkv(b, t, s, seed=0, dtype=jnp.float32):
